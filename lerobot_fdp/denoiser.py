@@ -1,0 +1,46 @@
+"""A DiT noise predictor conditioned on a set of observation features (DP-DiT, FDP's base)."""
+
+from __future__ import annotations
+
+from lerobot.configs.types import PolicyFeature
+from torch import Tensor, nn
+
+from lerobot_fdp.dit import ActionDiT
+from lerobot_fdp.encoders import ObservationEncoder
+
+
+class ConditionalDiT(nn.Module):
+    """``eps(x_t, y, t)``: ``encode`` maps observations to a conditioning vector (once per chunk),
+    ``forward`` predicts the noise. (B, H, A), (B,), (B, C) -> (B, H, A)."""
+
+    def __init__(
+        self,
+        features: dict[str, PolicyFeature],
+        action_dim: int,
+        config,
+        droppable: tuple[str, ...] = (),
+        final_layer_init: str | None = None,
+    ):
+        super().__init__()
+        self.encoder = ObservationEncoder(
+            features, config.n_obs_steps, config.lowdim_hidden_dim, config.lowdim_embed_dim, droppable
+        )
+        self.dit = ActionDiT(
+            action_dim=action_dim,
+            horizon=config.horizon,
+            cond_dim=self.encoder.out_dim,
+            dim=config.dim_model,
+            n_layers=config.n_layers,
+            n_heads=config.n_heads,
+            mlp_ratio=config.mlp_ratio,
+            dropout=config.dropout,
+            final_layer_init=final_layer_init or config.final_layer_init,
+        )
+
+    def encode(self, observations: dict[str, Tensor], drop: dict[str, Tensor] | None = None) -> Tensor:
+        return self.encoder(observations, drop)
+
+    def forward(
+        self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
+    ) -> Tensor:
+        return self.dit(x, timesteps, cond, block_residuals)

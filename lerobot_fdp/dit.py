@@ -1,0 +1,129 @@
+"""DiT building blocks with AdaLN-Zero conditioning (Peebles & Xie, 2023), for 1-D token sequences.
+
+Shapes: ``B`` batch, ``S`` tokens, ``D`` model width, ``H`` action horizon, ``A`` action dim.
+"""
+
+from __future__ import annotations
+
+import torch
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+from torch import Tensor, nn
+
+
+def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
+    """``x * (1 + scale) + shift`` with (B, D) modulations broadcast over tokens of x (B, S, D)."""
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+class TimestepEncoder(nn.Module):
+    """Diffusion step -> embedding: sinusoidal features then an MLP (diffusers). (B,) -> (B, D)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.sinusoid = Timesteps(dim, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.mlp = TimestepEmbedding(dim, dim)
+
+    def forward(self, timesteps: Tensor) -> Tensor:
+        features = self.sinusoid(timesteps)
+        return self.mlp(features.to(self.mlp.linear_1.weight.dtype))
+
+
+class DiTBlock(nn.Module):
+    """Self-attention + MLP, both modulated and gated by the conditioning. (B, S, D), (B, D) -> (B, S, D).
+
+    The modulation layer starts at zero, so a fresh block is the identity (AdaLN-Zero).
+    """
+
+    def __init__(self, dim: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+        super().__init__()
+        hidden = int(dim * mlp_ratio)
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.attn = nn.MultiheadAttention(dim, n_heads, dropout=dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(hidden, dim)
+        )
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        for module in self.mlp:
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                nn.init.zeros_(module.bias)
+        nn.init.xavier_uniform_(self.attn.in_proj_weight)
+        nn.init.zeros_(self.attn.in_proj_bias)
+        nn.init.xavier_uniform_(self.attn.out_proj.weight)
+        nn.init.zeros_(self.attn.out_proj.bias)
+        nn.init.zeros_(self.modulation[-1].weight)
+        nn.init.zeros_(self.modulation[-1].bias)
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = self.modulation(c).chunk(6, dim=-1)
+        h = modulate(self.norm1(x), shift_attn, scale_attn)
+        x = x + gate_attn.unsqueeze(1) * self.attn(h, h, h, need_weights=False)[0]
+        h = modulate(self.norm2(x), shift_mlp, scale_mlp)
+        return x + gate_mlp.unsqueeze(1) * self.mlp(h)
+
+
+class FinalLayer(nn.Module):
+    """Modulated LayerNorm then a projection to the output width. (B, S, D), (B, D) -> (B, S, out)."""
+
+    def __init__(self, dim: int, out_dim: int, init: str = "gaussian"):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
+        self.linear = nn.Linear(dim, out_dim)
+        for layer in (self.modulation[-1], self.linear):
+            if init == "gaussian":  # the paper's choice: slightly better than DiT's zeros
+                nn.init.normal_(layer.weight, std=0.02)
+            else:
+                nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        shift, scale = self.modulation(c).chunk(2, dim=-1)
+        return self.linear(modulate(self.norm(x), shift, scale))
+
+
+class ActionDiT(nn.Module):
+    """Noise predictor over an action chunk: ``eps(x_t, t, cond)``. (B, H, A), (B,), (B, C) -> (B, H, A).
+
+    Tokens are the H noisy actions; the conditioning ``c = emb(t) + W cond`` drives every block's
+    AdaLN. ``block_residuals`` (one (B, H, D) tensor per block) are added to the block outputs:
+    the hook for FDP's block-wise composition.
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int,
+        cond_dim: int,
+        dim: int,
+        n_layers: int,
+        n_heads: int,
+        mlp_ratio: float = 4.0,
+        dropout: float = 0.0,
+        final_layer_init: str = "gaussian",
+    ):
+        super().__init__()
+        self.action_embed = nn.Linear(action_dim, dim)
+        self.pos_embed = nn.Parameter(torch.empty(1, horizon, dim))
+        self.time_embed = TimestepEncoder(dim)
+        self.cond_embed = nn.Linear(cond_dim, dim)
+        self.blocks = nn.ModuleList(DiTBlock(dim, n_heads, mlp_ratio, dropout) for _ in range(n_layers))
+        self.final = FinalLayer(dim, action_dim, init=final_layer_init)
+        nn.init.normal_(self.pos_embed, std=0.02)
+        nn.init.xavier_uniform_(self.action_embed.weight)
+        nn.init.zeros_(self.action_embed.bias)
+
+    def forward(
+        self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
+    ) -> Tensor:
+        c = self.time_embed(timesteps) + self.cond_embed(cond)
+        h = self.action_embed(x) + self.pos_embed
+        for index, block in enumerate(self.blocks):
+            h = block(h, c)
+            if block_residuals is not None:
+                h = h + block_residuals[index]
+        return self.final(h, c)

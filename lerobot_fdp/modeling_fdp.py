@@ -1,0 +1,330 @@
+"""FDPPolicy: Factorized Diffusion Policies as a LeRobot ``PreTrainedPolicy``.
+
+Shapes: ``B`` batch, ``T = n_obs_steps``, ``H = horizon``, ``A`` action dim.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+import torchvision.transforms.v2 as transforms
+from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.training_utils import EMAModel
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION
+from torch import Tensor
+
+from lerobot_fdp.checkpoints import load_fdp_config, load_state_dict
+from lerobot_fdp.configuration_fdp import FDPConfig
+from lerobot_fdp.denoiser import ConditionalDiT
+from lerobot_fdp.hub import build_model_card
+from lerobot_fdp.residual import BlockwiseResidual
+
+
+class FDPPolicy(PreTrainedPolicy):
+    """Base DiT ``eps_theta(x_t, y^{1:k}, t)`` plus, in the residual phase, a residual
+    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled by DDIM on their sum."""
+
+    config_class = FDPConfig
+    name = "fdp"
+
+    def __init__(self, config: FDPConfig, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self._ema: EMAModel | None = None
+        self._ema_active = False
+
+        priority = config.resolved_priority
+        features = config.input_features
+        action_dim = config.action_feature.shape[0]
+        self.input_keys = priority.prioritized if config.phase == "base" else priority.all_keys
+        self.base = ConditionalDiT(
+            {key: features[key] for key in config.base_keys},
+            action_dim,
+            config,
+            droppable=priority.deprioritized if config.phase == "cfg" else (),
+        )
+        self.residual = self._make_residual({key: features[key] for key in priority.all_keys}, action_dim)
+        if config.phase == "residual":
+            if config.base_path is not None:
+                self._load_base(config.base_path)
+            self.base.requires_grad_(False)
+            self.base.eval()
+
+        self.noise_scheduler = DDPMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_start=config.beta_start,
+            beta_end=config.beta_end,
+            beta_schedule=config.beta_schedule,
+            clip_sample=config.clip_sample,
+            clip_sample_range=config.clip_sample_range,
+            prediction_type="epsilon",
+        )
+        self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config)
+        self.sampler.set_timesteps(config.num_inference_steps)
+        if config.crop_shape is not None:
+            self._train_crop = transforms.RandomCrop(config.crop_shape)
+            self._eval_crop = transforms.CenterCrop(config.crop_shape)
+        self.reset()
+
+    # --- construction -----------------------------------------------------------------------
+
+    def _make_residual(self, features, action_dim: int):
+        config = self.config
+        if config.phase != "residual":
+            return None
+        if config.composition == "blockwise":
+            return BlockwiseResidual(
+                features,
+                n_obs_steps=config.n_obs_steps,
+                horizon=config.horizon,
+                action_dim=action_dim,
+                dim=config.dim_model,
+                n_layers=config.n_layers,
+                n_heads=config.n_heads,
+                mlp_ratio=config.mlp_ratio,
+                dropout=config.dropout,
+                zero_layer=config.zero_layer,
+                image_shape=config.crop_shape,
+            )
+        # "output" starts at zero so that the composition starts as the base; "poco" is an
+        # ordinary full-conditional DiT trained on its own.
+        final_init = "zero" if config.composition == "output" else config.final_layer_init
+        return ConditionalDiT(features, action_dim, config, final_layer_init=final_init)
+
+    def _load_base(self, base_path: str) -> None:
+        """Load the frozen base (or, from a residual checkpoint, base and residual) from ``base_path``."""
+        config = self.config
+        source = load_fdp_config(base_path)
+        if source.phase == "cfg":
+            raise ValueError(f"base_path '{base_path}' is a cfg-phase checkpoint; train a base phase first.")
+        keys = config.base_keys if source.phase == "base" else config.resolved_priority.all_keys
+        theirs_keys = source.base_keys if source.phase == "base" else source.resolved_priority.all_keys
+        ours = {key: list(config.input_features[key].shape) for key in keys}
+        theirs = {key: list(source.input_features[key].shape) for key in theirs_keys}
+        ours[ACTION] = list(config.action_feature.shape)
+        theirs[ACTION] = list(source.action_feature.shape)
+        if ours != theirs:
+            raise ValueError(
+                f"The base checkpoint '{base_path}' does not match this run: it was trained on {theirs}, "
+                f"this run's {'prioritised' if source.phase == 'base' else 'input'} features are {ours}."
+            )
+        state = load_state_dict(base_path)
+        if source.phase == "base":
+            prefix = "base."
+            target, state = self.base, {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+        else:
+            if (source.composition, source.zero_layer) != (config.composition, config.zero_layer):
+                raise ValueError(
+                    f"Adapting '{base_path}' needs composition={source.composition} and "
+                    f"zero_layer={source.zero_layer}; got {config.composition} and {config.zero_layer}."
+                )
+            target = self
+        missing, unexpected = target.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"The base checkpoint '{base_path}' does not fit this architecture: "
+                f"missing {sorted(missing)}, unexpected {sorted(unexpected)}."
+            )
+        # From now on the weights live in this policy: a saved checkpoint is self-contained.
+        config.base_source, config.base_path = str(base_path), None
+
+    # --- LeRobot policy API -----------------------------------------------------------------
+
+    def get_optim_params(self) -> list[torch.nn.Parameter]:
+        return self._trainable_parameters()
+
+    def reset(self) -> None:
+        """Clear the observation and action queues; call on ``env.reset()``."""
+        self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.input_keys}
+        self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, None]:
+        """Denoising loss on a batch with actions (B, H, A) and observations (B, T, ...)."""
+        observations = self._observations(batch)
+        actions = batch[ACTION]
+        _check_finite({ACTION: actions})
+        noise = torch.randn_like(actions)
+        timesteps = torch.randint(
+            0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
+        )
+        noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
+        predicted = self._training_noise(noisy_actions, timesteps, observations)
+        loss = F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2))
+        return (loss.mean() if reduction == "mean" else loss), None
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """The ``n_action_steps`` actions to execute: (B, n_action_steps, A).
+
+        Uses the queued observation history after ``select_action``, else ``batch`` directly.
+        """
+        if any(len(self._queues[key]) for key in self.input_keys):
+            batch = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys}
+        observations = self._observations(batch)
+        actions = self._sample(observations, noise)
+        start = self.config.n_obs_steps - 1
+        return actions[:, start : start + self.config.n_action_steps]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls."""
+        batch = {key: value for key, value in batch.items() if key != ACTION}
+        self._queues = populate_queues(self._queues, batch)
+        if not self._queues[ACTION]:
+            self._queues[ACTION].extend(self.predict_action_chunk(batch, noise=noise).transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step: advance the EMA of the weights."""
+        if not self.config.use_ema:
+            return
+        parameters = self._trainable_parameters()
+        if self._ema is None:
+            self._ema = EMAModel(
+                parameters, decay=self.config.ema_decay, use_ema_warmup=True, power=self.config.ema_power
+            )
+        else:
+            self._ema.step(parameters)
+
+    def train(self, mode: bool = True) -> FDPPolicy:
+        """Eval mode swaps the EMA weights in; train mode swaps the trained ones back. The
+        frozen base always stays in eval mode."""
+        super().train(mode)
+        if self.config.phase == "residual":
+            self.base.eval()
+        self._set_ema_weights(not mode)
+        return self
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        with self._ema_weights():
+            super()._save_pretrained(save_directory, state_dict=state_dict)
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        return build_model_card(self.config, dataset_repo_id, license=license, tags=tags)
+
+    # --- noise prediction -------------------------------------------------------------------
+
+    def _context(self, observations: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+        """Observation encodings, computed once per chunk: (base conditioning, residual context)."""
+        base_cond = self.base.encode(observations)
+        if self.config.phase == "cfg":
+            batch = base_cond.shape[0]
+            drop_all = {
+                key: torch.ones(batch, dtype=torch.bool, device=base_cond.device)
+                for key in self.config.resolved_priority.deprioritized
+            }
+            return base_cond, self.base.encode(observations, drop_all)
+        residual_context = None if self.residual is None else self.residual.encode(observations)
+        return base_cond, residual_context
+
+    def _predicted_noise(self, x: Tensor, timesteps: Tensor, context) -> Tensor:
+        """The sampling rule of each method. (B, H, A) -> (B, H, A)."""
+        config = self.config
+        base_cond, other = context
+        if config.phase == "base":
+            return self.base(x, timesteps, base_cond)
+        if config.phase == "cfg":
+            both = self.base(torch.cat([x, x]), torch.cat([timesteps, timesteps]), torch.cat([base_cond, other]))
+            full, prioritized = both.chunk(2)
+            return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized
+        if config.composition == "blockwise":
+            return self.base(x, timesteps, base_cond, block_residuals=self.residual(x, timesteps, other))
+        weight = config.poco_weight if config.composition == "poco" else 1.0
+        return self.base(x, timesteps, base_cond) + weight * self.residual(x, timesteps, other)
+
+    def _training_noise(self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor]) -> Tensor:
+        """The prediction the loss compares with the true noise. The frozen base has no trainable
+        parameters, so in the residual phase the loss is ``||eps - eps_theta - eps_phi||^2``."""
+        config = self.config
+        if config.phase == "cfg":
+            batch = x.shape[0]
+            drop = {
+                key: torch.rand(batch, device=x.device) < config.cfg_drop_prob
+                for key in config.resolved_priority.deprioritized
+            }
+            return self.base(x, timesteps, self.base.encode(observations, drop))
+        if config.phase == "residual" and config.composition == "poco":
+            return self.residual(x, timesteps, self.residual.encode(observations))
+        return self._predicted_noise(x, timesteps, self._context(observations))
+
+    def _sample(self, observations: dict[str, Tensor], noise: Tensor | None) -> Tensor:
+        """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A)."""
+        context = self._context(observations)
+        batch = context[0].shape[0]
+        shape = (batch, self.config.horizon, self.config.action_feature.shape[0])
+        x = noise if noise is not None else torch.randn(shape, device=context[0].device)
+        for t in self.sampler.timesteps:
+            timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
+            x = self.sampler.step(self._predicted_noise(x, timesteps, context), t, x).prev_sample
+        return x
+
+    # --- inputs -----------------------------------------------------------------------------
+
+    def _observations(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The inputs this policy uses, checked and shaped (B, T, *feature shape); images cropped."""
+        observations = {}
+        for key in self.input_keys:
+            if key not in batch:
+                raise KeyError(f"Observation '{key}' is missing; this FDP policy reads {list(self.input_keys)}.")
+            x = batch[key]
+            expected = tuple(self.config.input_features[key].shape)
+            if tuple(x.shape[-len(expected) :]) != expected or x.ndim not in (len(expected) + 1, len(expected) + 2):
+                raise ValueError(
+                    f"Observation '{key}' has shape {tuple(x.shape)}; expected (B, {self.config.n_obs_steps}, "
+                    f"{', '.join(map(str, expected))}) or (B, {', '.join(map(str, expected))})."
+                )
+            if x.ndim == len(expected) + 1:
+                x = x.unsqueeze(1).expand(-1, self.config.n_obs_steps, *expected)
+            if x.shape[1] != self.config.n_obs_steps:
+                raise ValueError(
+                    f"Observation '{key}' holds {x.shape[1]} steps; n_obs_steps={self.config.n_obs_steps}."
+                )
+            observations[key] = x
+        _check_finite(observations)
+        if self.config.crop_shape is not None:
+            crop = self._train_crop if self.training else self._eval_crop
+            for key in self.config.image_features:
+                if key in observations:
+                    x = observations[key]
+                    observations[key] = crop(x.flatten(0, 1)).unflatten(0, x.shape[:2])
+        return observations
+
+    # --- EMA --------------------------------------------------------------------------------
+
+    def _trainable_parameters(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def _set_ema_weights(self, active: bool) -> None:
+        if self._ema is None or active == self._ema_active:
+            return
+        parameters = self._trainable_parameters()
+        if active:
+            self._ema.store(parameters)
+            self._ema.copy_to(parameters)
+        else:
+            self._ema.restore(parameters)
+        self._ema_active = active
+
+    @contextmanager
+    def _ema_weights(self):
+        was_active = self._ema_active
+        self._set_ema_weights(True)
+        try:
+            yield
+        finally:
+            self._set_ema_weights(was_active)
+
+
+def _check_finite(tensors: dict[str, Tensor]) -> None:
+    """Raise naming the first key holding NaN or inf (one device sync for all keys)."""
+    flags = torch.stack([torch.isfinite(x).all() for x in tensors.values()])
+    if not bool(flags.all()):
+        bad = next(key for key, ok in zip(tensors, flags.tolist(), strict=True) if not ok)
+        raise ValueError(f"'{bad}' contains NaN or inf values.")

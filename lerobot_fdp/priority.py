@@ -1,0 +1,128 @@
+"""Modality priority strings such as ``prop>vision`` mapped onto LeRobot feature keys.
+
+A priority string has two groups separated by ``>``. The first group holds the prioritised
+modalities ``y^{1:k}`` that the base policy sees; the second the de-prioritised ones
+``y^{k+1:M}`` that only the residual sees. Within a group, entries are comma-joined and each
+entry is an alias or an explicit feature key:
+
+==============  =========================================================
+alias           feature keys
+==============  =========================================================
+``prop``        ``observation.state``
+``env-state``   ``observation.environment_state``
+``vision``      every ``observation.images.*`` key
+``tactile``     every key starting with ``observation.tactile``
+``pcd``         every key starting with ``observation.pointcloud``
+``*``           every input feature not named elsewhere in the string
+==============  =========================================================
+
+A single group (``prop,vision``) conditions one model on everything: the DP-DiT baseline.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_PREFIX, OBS_STATE
+
+REST = "*"
+_EXACT_ALIASES = {"prop": OBS_STATE, "env-state": OBS_ENV_STATE}
+_PREFIX_ALIASES = {
+    "vision": OBS_IMAGES + ".",
+    "tactile": OBS_PREFIX + "tactile",
+    "pcd": OBS_PREFIX + "pointcloud",
+}
+ALIASES = (*_EXACT_ALIASES, *_PREFIX_ALIASES, REST)
+
+
+@dataclass(frozen=True)
+class ModalityPriority:
+    """Resolved priority: ``groups[0]`` is prioritised; ``all_keys`` is every key in priority order."""
+
+    groups: tuple[tuple[str, ...], ...]
+
+    @property
+    def prioritized(self) -> tuple[str, ...]:
+        return self.groups[0]
+
+    @property
+    def deprioritized(self) -> tuple[str, ...]:
+        return tuple(key for group in self.groups[1:] for key in group)
+
+    @property
+    def all_keys(self) -> tuple[str, ...]:
+        return tuple(key for group in self.groups for key in group)
+
+
+def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
+    """Resolve ``spec`` against the dataset's input feature keys ``available``.
+
+    Raises ``ValueError`` naming the offending entry and the available keys for an unknown
+    alias or key, an empty group, a key in two groups, more than two groups, or a modality
+    the dataset lacks.
+    """
+    available = list(available)
+    shown = ", ".join(available) or "(none)"
+    raw_groups = [group.strip() for group in spec.split(">")]
+    if len(raw_groups) > 2:
+        raise ValueError(
+            f"Priority '{spec}' has {len(raw_groups)} groups; FDP factorises the score into a "
+            "prioritised group and the rest, so use at most one '>' (join modalities with ',')."
+        )
+    entries_per_group = []
+    for index, group in enumerate(raw_groups):
+        entries = [entry.strip() for entry in group.split(",")]
+        if not group or any(not entry for entry in entries):
+            raise ValueError(f"Priority '{spec}': group {index + 1} is empty. Available keys: {shown}.")
+        entries_per_group.append(entries)
+
+    named = set()  # keys claimed by explicit entries; '*' takes what is left
+    for entries in entries_per_group:
+        for entry in entries:
+            if entry != REST:
+                named.update(_expand(entry, available, spec))
+    owner: dict[str, int] = {}
+    groups = []
+    for index, entries in enumerate(entries_per_group):
+        keys: list[str] = []
+        for entry in entries:
+            if entry == REST:
+                expanded = [key for key in available if key not in named]
+            else:
+                expanded = _expand(entry, available, spec)
+            if not expanded:
+                raise ValueError(
+                    f"Priority '{spec}': '{entry}' matches no input feature of the dataset. "
+                    f"Available keys: {shown}."
+                )
+            for key in expanded:
+                if key in owner and owner[key] != index:
+                    raise ValueError(
+                        f"Priority '{spec}': '{key}' is in group {owner[key] + 1} and group {index + 1}; "
+                        "each modality belongs to exactly one group."
+                    )
+                owner[key] = index
+                if key not in keys:
+                    keys.append(key)
+        groups.append(tuple(keys))
+    return ModalityPriority(tuple(groups))
+
+
+def _expand(entry: str, available: list[str], spec: str) -> list[str]:
+    if entry in _EXACT_ALIASES:
+        key = _EXACT_ALIASES[entry]
+        return [key] if key in available else []
+    if entry in _PREFIX_ALIASES:
+        return [key for key in available if key.startswith(_PREFIX_ALIASES[entry])]
+    if entry.startswith(OBS_PREFIX):
+        if entry not in available:
+            raise ValueError(
+                f"Priority '{spec}': feature key '{entry}' is not an input of the dataset. "
+                f"Available keys: {', '.join(available) or '(none)'}."
+            )
+        return [entry]
+    raise ValueError(
+        f"Priority '{spec}': unknown modality '{entry}'. Use an alias ({', '.join(ALIASES)}) "
+        f"or a feature key. Available keys: {', '.join(available) or '(none)'}."
+    )
