@@ -6,6 +6,7 @@ Shapes: ``B`` batch, ``S`` tokens, ``D`` model width, ``H`` action horizon, ``A`
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import Tensor, nn
 
@@ -28,6 +29,22 @@ class TimestepEncoder(nn.Module):
         return self.mlp(features.to(self.mlp.linear_1.weight.dtype))
 
 
+class SelfAttention(nn.Module):
+    """Multi-head self-attention on ``scaled_dot_product_attention``. (B, S, D) -> (B, S, D)."""
+
+    def __init__(self, dim: int, n_heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.n_heads = n_heads
+        self.dropout = dropout
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        q, k, v = self.qkv(x).unflatten(-1, (3, self.n_heads, -1)).permute(2, 0, 3, 1, 4)  # 3 x (B, h, S, d)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).flatten(2))
+
+
 class DiTBlock(nn.Module):
     """Self-attention + MLP, both modulated and gated by the conditioning. (B, S, D), (B, D) -> (B, S, D).
 
@@ -38,7 +55,7 @@ class DiTBlock(nn.Module):
         super().__init__()
         hidden = int(dim * mlp_ratio)
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.attn = nn.MultiheadAttention(dim, n_heads, dropout=dropout, batch_first=True)
+        self.attn = SelfAttention(dim, n_heads, dropout)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.mlp = nn.Sequential(
             nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(hidden, dim)
@@ -47,21 +64,17 @@ class DiTBlock(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        for module in self.mlp:
+        for module in (*self.mlp, self.attn.qkv, self.attn.proj):
             if isinstance(module, nn.Linear):
                 nn.init.xavier_uniform_(module.weight)
                 nn.init.zeros_(module.bias)
-        nn.init.xavier_uniform_(self.attn.in_proj_weight)
-        nn.init.zeros_(self.attn.in_proj_bias)
-        nn.init.xavier_uniform_(self.attn.out_proj.weight)
-        nn.init.zeros_(self.attn.out_proj.bias)
         nn.init.zeros_(self.modulation[-1].weight)
         nn.init.zeros_(self.modulation[-1].bias)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
         shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = self.modulation(c).chunk(6, dim=-1)
         h = modulate(self.norm1(x), shift_attn, scale_attn)
-        x = x + gate_attn.unsqueeze(1) * self.attn(h, h, h, need_weights=False)[0]
+        x = x + gate_attn.unsqueeze(1) * self.attn(h)
         h = modulate(self.norm2(x), shift_mlp, scale_mlp)
         return x + gate_mlp.unsqueeze(1) * self.mlp(h)
 

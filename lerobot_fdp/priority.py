@@ -100,7 +100,7 @@ def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
                 if key in owner and owner[key] != index:
                     raise ValueError(
                         f"Priority '{spec}': '{key}' is in group {owner[key] + 1} and group {index + 1}; "
-                        "each modality belongs to exactly one group."
+                        f"each modality belongs to exactly one group. Available keys: {shown}."
                     )
                 owner[key] = index
                 if key not in keys:

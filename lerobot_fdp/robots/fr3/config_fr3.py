@@ -1,0 +1,45 @@
+"""``--robot.type=fr3`` config (importing this module is cheap: no Franka library, no mujoco)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.cameras import CameraConfig
+from lerobot.robots.config import RobotConfig
+
+FR3_HOME = (0.0, -0.7854, 0.0, -2.3562, 0.0, 1.5708, 0.7854)
+
+
+@RobotConfig.register_subclass("fr3")
+@dataclass
+class FR3Config(RobotConfig):
+    """Franka Research 3, joint position control, with the joint-delta safety stop.
+
+    backend: "real" (franky-control, needs ``pip install lerobot_policy_fdp[fr3]``) or "sim" (MuJoCo).
+    control_hz: rate at which ``send_action`` is called (10 for policy rollout, 30 for recording); the
+        sim backend integrates 1/control_hz seconds per command.
+    """
+
+    backend: str = "real"
+    robot_ip: str = "172.16.0.2"
+    control_hz: float = 10.0
+    # Safety stop: ||j_target - j_current||_2 <= safety_threshold [rad]; can't be disabled on "real".
+    safety_threshold: float = 0.1
+    # Real backend: fraction of FR3 velocity/acceleration/jerk limits used by the joint controller.
+    relative_dynamics_factor: float = 0.2
+    gripper_speed: float = 0.05  # m/s
+    gripper_min_change: float = 0.005  # m; smaller gripper width changes are not sent
+    home_joints: tuple[float, ...] = FR3_HOME
+    # Real backend cameras (LeRobot camera configs: opencv / intelrealsense).
+    cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    # Sim backend cameras: names from ("wrist", "static"), rendered at sim_image_height x sim_image_width.
+    sim_cameras: list[str] = field(default_factory=lambda: ["wrist", "static"])
+    sim_image_height: int = 96
+    sim_image_width: int = 128
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.backend not in ("real", "sim"):
+            raise ValueError(f"robot.backend must be 'real' or 'sim', got {self.backend!r}")
+        if len(self.home_joints) != 7:
+            raise ValueError("home_joints needs 7 values")

@@ -1,0 +1,136 @@
+"""LeRobot ``Robot`` for the Franka Research 3 (``--robot.type=fr3``), real or MuJoCo backend.
+
+Observation: ``joint_1.pos`` .. ``joint_7.pos`` [rad], ``gripper.pos`` (width, m), one (H, W, 3) uint8
+image per camera. Action: same 8 scalars; the arm targets pass the JointDeltaGuard before anything is sent.
+"""
+
+from __future__ import annotations
+
+import logging
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from lerobot.robots.robot import Robot
+
+from lerobot_fdp.robots.fr3.config_fr3 import FR3Config
+from lerobot_fdp.robots.safety import JointDeltaGuard
+
+logger = logging.getLogger(__name__)
+
+JOINT_KEYS = [f"joint_{i}.pos" for i in range(1, 8)]
+GRIPPER_KEY = "gripper.pos"
+
+
+class FR3(Robot):
+    config_class = FR3Config
+    name = "fr3"
+
+    def __init__(self, config: FR3Config):
+        super().__init__(config)
+        self.config = config
+        self.backend = self._make_backend(config)
+        self.guard = JointDeltaGuard(threshold=config.safety_threshold, on_stop=self.backend.stop)
+        self.cameras = {}
+        if config.backend == "real" and config.cameras:
+            from lerobot.cameras import make_cameras_from_configs
+
+            self.cameras = make_cameras_from_configs(config.cameras)
+
+    @staticmethod
+    def _make_backend(config: FR3Config):
+        if config.backend == "sim":
+            from lerobot_fdp.robots.fr3.backend_sim import SimFR3Backend
+
+            return SimFR3Backend(config.control_hz, np.asarray(config.home_joints), config.sim_cameras,
+                                 config.sim_image_height, config.sim_image_width)
+        from lerobot_fdp.robots.fr3.backend_real import RealFR3Backend, import_franky
+
+        import_franky()  # fail at construction, with the install hint, not mid-rollout
+        return RealFR3Backend(config.robot_ip, config.relative_dynamics_factor, config.gripper_speed,
+                              config.gripper_min_change)
+
+    @property
+    def _camera_shapes(self) -> dict[str, tuple[int, int, int]]:
+        if self.config.backend == "sim":
+            h, w = self.config.sim_image_height, self.config.sim_image_width
+            return {name: (h, w, 3) for name in self.config.sim_cameras}
+        return {name: (cfg.height, cfg.width, 3) for name, cfg in self.config.cameras.items()}
+
+    @cached_property
+    def observation_features(self) -> dict:
+        return {**dict.fromkeys(JOINT_KEYS, float), GRIPPER_KEY: float, **self._camera_shapes}
+
+    @cached_property
+    def action_features(self) -> dict:
+        return {**dict.fromkeys(JOINT_KEYS, float), GRIPPER_KEY: float}
+
+    @property
+    def is_connected(self) -> bool:
+        return self.backend.connected and all(cam.is_connected for cam in self.cameras.values())
+
+    def connect(self, calibrate: bool = True) -> None:
+        self.backend.connect()
+        for cam in self.cameras.values():
+            cam.connect()
+        self.guard.reset()
+        logger.info("%s connected (backend=%s)", self, self.config.backend)
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True
+
+    def calibrate(self) -> None:
+        pass  # the FR3 is factory calibrated
+
+    def configure(self) -> None:
+        pass
+
+    def read_joint_positions(self) -> np.ndarray:
+        """Current arm joints, (7,) rad."""
+        return self.backend.read_joints()
+
+    def get_observation(self) -> dict[str, Any]:
+        if not self.is_connected:
+            raise ConnectionError(f"{self} is not connected")
+        q = self.backend.read_joints()
+        obs: dict[str, Any] = {k: float(v) for k, v in zip(JOINT_KEYS, q, strict=True)}
+        obs[GRIPPER_KEY] = self.backend.read_gripper()
+        obs.update(self.backend.read_images())
+        for name, cam in self.cameras.items():
+            obs[name] = cam.read_latest()
+        return obs
+
+    def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
+        """Guard-check the 7 joint targets against the measured joints, then command them.
+
+        Raises SafetyStopError (nothing sent, robot stopped, episode failed) on a violation.
+        """
+        if not self.is_connected:
+            raise ConnectionError(f"{self} is not connected")
+        target = np.array([float(action.get(k, np.nan)) for k in JOINT_KEYS])
+        target = self.guard.check(target, self.backend.read_joints())
+        gripper = action.get(GRIPPER_KEY)
+        gripper = None if gripper is None or not np.isfinite(float(gripper)) else float(gripper)
+        self.backend.command(target, gripper)
+        sent = {k: float(v) for k, v in zip(JOINT_KEYS, target, strict=True)}
+        if gripper is not None:
+            sent[GRIPPER_KEY] = gripper
+        return sent
+
+    @property
+    def episode_failed(self) -> bool:
+        return self.guard.episode_failed
+
+    def reset_episode(self, joints: np.ndarray | None = None) -> None:
+        """Home the arm (default ``config.home_joints``) and re-arm the safety guard."""
+        self.backend.reset(np.asarray(self.config.home_joints if joints is None else joints, dtype=float))
+        self.guard.reset()
+
+    def disconnect(self) -> None:
+        for cam in self.cameras.values():
+            if cam.is_connected:
+                cam.disconnect()
+        if self.backend.connected:
+            self.backend.disconnect()
+        logger.info("%s disconnected", self)

@@ -1,0 +1,279 @@
+"""Behaviour of FDPPolicy on tiny configs: shapes, learning, factorisation, composition, sampling."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import ACTION_DIM, random_batch, tiny_config
+
+from lerobot_fdp.modeling_fdp import FDPPolicy
+
+OBS_KEYS = ("observation.state", "observation.environment_state", "observation.images.top")
+
+
+def observations(batch):
+    return {key: batch[key] for key in OBS_KEYS}
+
+
+def save_base(tmp_path, **config):
+    """A base-phase policy saved like lerobot-train does; returns (policy, checkpoint dir)."""
+    torch.manual_seed(0)
+    base = FDPPolicy(tiny_config(priority="prop>vision,env-state", **config))
+    # Non-trivial weights everywhere so that "unchanged" really means something.
+    with torch.no_grad():
+        for p in base.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    base.save_pretrained(tmp_path / "base")
+    return base, tmp_path / "base"
+
+
+def residual_policy(base_dir, **config):
+    return FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(base_dir), **config))
+
+
+def test_forward_and_chunk_shapes():
+    policy = FDPPolicy(tiny_config())
+    loss, _ = policy.forward(random_batch())
+    assert loss.shape == () and loss.item() > 0
+    per_sample, _ = policy.forward(random_batch(), reduction="none")
+    assert per_sample.shape == (4,)
+    policy.eval()
+    chunk = policy.predict_action_chunk(observations(random_batch()))
+    assert chunk.shape == (4, policy.config.n_action_steps, ACTION_DIM)
+
+
+def test_base_loss_falls_on_a_fixed_batch():
+    torch.manual_seed(0)
+    policy = FDPPolicy(tiny_config(priority="prop,env-state"))
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    batch = random_batch(batch_size=16)
+
+    def mean_loss():
+        torch.manual_seed(1)
+        return sum(policy.forward(batch)[0].item() for _ in range(10)) / 10
+
+    before = mean_loss()
+    for _ in range(150):
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert mean_loss() < 0.5 * before
+
+
+def test_base_ignores_deprioritized_modalities():
+    policy = FDPPolicy(tiny_config(priority="prop>vision,env-state")).eval()
+    obs = observations(random_batch())
+    shifted = dict(obs)
+    shifted["observation.images.top"] = torch.rand_like(obs["observation.images.top"])
+    shifted["observation.environment_state"] = obs["observation.environment_state"] + 5.0
+    noise = torch.randn(4, policy.config.horizon, ACTION_DIM)
+    assert torch.equal(policy.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(shifted, noise=noise))
+    moved = dict(obs)
+    moved["observation.state"] = obs["observation.state"] + 1.0
+    assert not torch.equal(policy.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(moved, noise=noise))
+
+
+@pytest.mark.parametrize(
+    ("composition", "zero_layer"), [("blockwise", "conv"), ("blockwise", "linear"), ("output", "conv")]
+)
+def test_untrained_residual_leaves_the_base_prediction_unchanged(tmp_path, composition, zero_layer):
+    base, base_dir = save_base(tmp_path)
+    fdp = residual_policy(base_dir, composition=composition, zero_layer=zero_layer)
+    base.eval(), fdp.eval()
+    obs = fdp._observations(observations(random_batch()))
+    x = torch.randn(4, 16, ACTION_DIM)
+    t = torch.randint(0, 100, (4,))
+    eps_base = base._predicted_noise(x, t, base._context(obs))
+    eps_fdp = fdp._predicted_noise(x, t, fdp._context(obs))
+    assert torch.equal(eps_base, eps_fdp)
+    # ...but the residual does see the de-prioritised modalities: its block outputs are live.
+    if composition == "blockwise":
+        tokens = fdp.residual.encode(obs)
+        shifted = dict(obs, **{"observation.images.top": torch.rand_like(obs["observation.images.top"])})
+        assert not torch.equal(tokens, fdp.residual.encode(shifted))
+
+
+@pytest.mark.parametrize("composition", ["blockwise", "output", "poco"])
+def test_residual_trains_while_the_base_stays_bit_identical(tmp_path, composition):
+    _, base_dir = save_base(tmp_path)
+    fdp = residual_policy(base_dir, composition=composition)
+    fdp.train()
+    frozen = {name: p.clone() for name, p in fdp.base.named_parameters()}
+    optimizer = torch.optim.AdamW(fdp.get_optim_params(), lr=1e-3, weight_decay=1e-3)
+    optimized = {id(p) for group in optimizer.param_groups for p in group["params"]}
+    assert optimized.isdisjoint(id(p) for p in fdp.base.parameters())
+    assert not fdp.base.training and not any(p.requires_grad for p in fdp.base.parameters())
+    for step in range(3):
+        loss, _ = fdp.forward(random_batch(seed=step))
+        optimizer.zero_grad()
+        loss.backward()
+        grads = [p.grad for p in fdp.residual.parameters() if p.grad is not None]
+        assert grads and max(g.abs().max().item() for g in grads) > 0
+        assert all(p.grad is None for p in fdp.base.parameters())
+        optimizer.step()
+        fdp.update()
+    for name, p in fdp.base.named_parameters():
+        assert torch.equal(p, frozen[name]), name
+
+
+def test_residual_loss_is_the_factorised_objective(tmp_path):
+    base, base_dir = save_base(tmp_path)
+    fdp = residual_policy(base_dir, composition="output")
+    with torch.no_grad():  # make the residual non-zero
+        for p in fdp.residual.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    batch = random_batch()
+    torch.manual_seed(3)
+    loss, _ = fdp.forward(batch)
+    # Recompute ||eps - eps_theta - eps_phi||^2 by hand with the same random draws.
+    torch.manual_seed(3)
+    noise = torch.randn_like(batch["action"])
+    t = torch.randint(0, 100, (4,))
+    x_t = fdp.noise_scheduler.add_noise(batch["action"], noise, t)
+    obs = fdp._observations(batch)
+    eps_theta = base.eval().base(x_t, t, base.base.encode(obs))
+    eps_phi = fdp.residual(x_t, t, fdp.residual.encode(obs))
+    assert torch.allclose(loss, ((noise - eps_theta - eps_phi) ** 2).mean(), atol=1e-6)
+
+
+def test_sampling_encodes_once_per_chunk_and_denoises_once_per_ddim_step(tmp_path):
+    _, base_dir = save_base(tmp_path)
+    fdp = residual_policy(base_dir, composition="blockwise", n_action_steps=4).eval()
+    calls = {"base_encoder": 0, "base_dit": 0, "residual_tokenizer": 0, "residual": 0}
+
+    def counter(name):
+        def hook(*_):
+            calls[name] += 1
+
+        return hook
+
+    fdp.base.encoder.register_forward_hook(counter("base_encoder"))
+    fdp.base.dit.register_forward_hook(counter("base_dit"))
+    fdp.residual.tokenizer.register_forward_hook(counter("residual_tokenizer"))
+    fdp.residual.register_forward_hook(counter("residual"))
+    frame = {key: value[:, -1] for key, value in observations(random_batch(batch_size=1)).items()}
+    fdp.reset()
+    actions = [fdp.select_action(frame) for _ in range(8)]  # two chunks of 4
+    assert all(a.shape == (1, ACTION_DIM) for a in actions)
+    steps = fdp.config.num_inference_steps
+    assert calls == {"base_encoder": 2, "base_dit": 2 * steps, "residual_tokenizer": 2, "residual": 2 * steps}
+
+
+def test_select_action_queues_and_reset():
+    policy = FDPPolicy(tiny_config(n_action_steps=3)).eval()
+    frame = {key: value[:, -1] for key, value in observations(random_batch(batch_size=1)).items()}
+    torch.manual_seed(0)
+    first = [policy.select_action(frame) for _ in range(3)]
+    assert len(policy._queues["action"]) == 0
+    assert len(policy._queues["observation.state"]) == policy.config.n_obs_steps
+    policy.reset()
+    assert all(len(queue) == 0 for queue in policy._queues.values())
+    torch.manual_seed(0)
+    again = [policy.select_action(frame) for _ in range(3)]
+    assert all(torch.equal(a, b) for a, b in zip(first, again, strict=True))
+
+
+def test_cfg_drops_the_weaker_modality_at_the_configured_rate():
+    torch.manual_seed(0)
+    policy = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="cfg", cfg_drop_prob=0.2))
+    dropped = []
+
+    def spy(module, args, kwargs, output):
+        drop = args[1] if len(args) > 1 else kwargs.get("drop")
+        dropped.append(drop["observation.images.top"].float().mean().item())
+
+    policy.base.encoder.register_forward_hook(spy, with_kwargs=True)
+    for _ in range(50):
+        policy.forward(random_batch(batch_size=64))
+    assert abs(sum(dropped) / len(dropped) - 0.2) < 0.03
+
+
+def test_cfg_with_zero_weight_equals_the_conditional_model():
+    torch.manual_seed(0)
+    policy = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="cfg", cfg_weight=0.0)).eval()
+    obs = policy._observations(observations(random_batch()))
+    x, t = torch.randn(4, 16, ACTION_DIM), torch.randint(0, 100, (4,))
+    conditional = policy.base(x, t, policy.base.encode(obs))
+    assert torch.allclose(policy._predicted_noise(x, t, policy._context(obs)), conditional, atol=1e-6)
+    policy.config.cfg_weight = 0.1
+    guided = policy._predicted_noise(x, t, policy._context(obs))
+    assert not torch.allclose(guided, conditional, atol=1e-6)
+
+
+def test_poco_with_zero_weight_equals_the_base(tmp_path):
+    base, base_dir = save_base(tmp_path)
+    poco = residual_policy(base_dir, composition="poco", poco_weight=0.0).eval()
+    base.eval()
+    obs = poco._observations(observations(random_batch()))
+    x, t = torch.randn(4, 16, ACTION_DIM), torch.randint(0, 100, (4,))
+    assert torch.equal(poco._predicted_noise(x, t, poco._context(obs)), base._predicted_noise(x, t, base._context(obs)))
+
+
+def test_ema_weights_are_used_in_eval_and_restored_for_training():
+    policy = FDPPolicy(tiny_config(ema_decay=0.5))
+    optimizer = torch.optim.SGD(policy.get_optim_params(), lr=0.5)
+    for step in range(3):
+        loss, _ = policy.forward(random_batch(seed=step))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+    trained = [p.clone() for p in policy.get_optim_params()]
+    policy.eval()
+    shadow = [p.clone() for p in policy.get_optim_params()]
+    assert any(not torch.equal(a, b) for a, b in zip(trained, shadow, strict=True))
+    assert all(torch.equal(s, e) for s, e in zip(shadow, policy._ema.shadow_params, strict=True))
+    policy.train()
+    assert all(torch.equal(a, b) for a, b in zip(trained, policy.get_optim_params(), strict=True))
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        (lambda b: b.update({"observation.images.top": torch.rand(4, 2, 3, 16, 16)}), "'observation.images.top' has shape"),
+        (lambda b: b["observation.state"].__setitem__((0, 0, 0), float("nan")), "'observation.state' contains NaN"),
+        (lambda b: b.pop("observation.environment_state"), "'observation.environment_state' is missing"),
+        (lambda b: b.update({"observation.state": torch.randn(4, 3, 5)}), "holds 3 steps"),
+    ],
+)
+def test_bad_observations_fail_naming_the_key(change, fragment):
+    policy = FDPPolicy(tiny_config(priority="prop,vision,env-state"))
+    batch = random_batch()
+    change(batch)
+    with pytest.raises((ValueError, KeyError)) as error:
+        policy.forward(batch)
+    assert fragment in str(error.value)
+
+
+def test_paper_sized_parameter_counts():
+    """DiT-S base and the residual's zero-layer variants at the paper's visual setting
+    (two 96x96 cameras, 3 observation steps, 15-step chunks)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_fdp.configuration_fdp import FDPConfig
+    from lerobot_fdp.residual import BlockwiseResidual
+
+    features = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (9,)),
+        "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+        "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+    }
+    config = FDPConfig(
+        input_features=features,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (9,))},
+        n_obs_steps=3,
+        horizon=15,
+        n_action_steps=8,
+        priority="prop>vision",
+        device="cpu",
+    )
+    with torch.device("meta"):
+        base = FDPPolicy(config).base
+        conv, linear = (
+            BlockwiseResidual(features, 3, 15, 9, 384, 12, 6, zero_layer=kind) for kind in ("conv", "linear")
+        )
+    millions = lambda m: sum(p.numel() for p in m.parameters()) / 1e6  # noqa: E731
+    assert 25 < millions(base) < 40  # paper: ~30M prop base
+    assert 45 < millions(conv) < 65  # paper: ~55M
+    assert 250 < millions(linear) < 330  # paper: ~290M
