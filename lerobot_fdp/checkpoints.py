@@ -14,16 +14,16 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
 
-def resolve_checkpoint_dir(path_or_repo: str) -> Path:
-    """A ``pretrained_model`` folder for a local checkpoint dir (any of ``out/checkpoints/last``,
-    its ``pretrained_model``) or a hub repo id (downloaded to the cache)."""
+def resolve_checkpoint_dir(path_or_repo: str, marker: str = CONFIG_NAME) -> Path:
+    """The folder holding ``marker`` for a local checkpoint dir (``out/checkpoints/last`` or its
+    ``pretrained_model``) or a hub repo id (downloaded to the cache)."""
     path = Path(path_or_repo).expanduser()
     if path.is_dir():
         for candidate in (path, path / "pretrained_model"):
-            if (candidate / CONFIG_NAME).is_file():
+            if (candidate / marker).is_file():
                 return candidate
         raise FileNotFoundError(
-            f"base_path '{path_or_repo}' holds no {CONFIG_NAME} (looked in it and in its pretrained_model/)."
+            f"base_path '{path_or_repo}' holds no {marker} (looked in it and in its pretrained_model/)."
         )
     if path.exists() or "/" not in path_or_repo or path_or_repo.startswith((".", "/", "~")):
         raise FileNotFoundError(f"base_path '{path_or_repo}' is neither a checkpoint folder nor a hub repo id.")
@@ -49,10 +49,9 @@ def load_state_dict(path_or_repo: str) -> dict[str, torch.Tensor]:
 
 def load_normalizer_stats(path_or_repo: str) -> dict[str, dict[str, torch.Tensor]]:
     """Normalisation statistics of the checkpoint's preprocessor, keyed by feature."""
-    directory = resolve_checkpoint_dir(path_or_repo)
-    pipeline = PolicyProcessorPipeline.from_pretrained(
-        directory, config_filename=f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
-    )
+    config_filename = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
+    directory = resolve_checkpoint_dir(path_or_repo, marker=config_filename)
+    pipeline = PolicyProcessorPipeline.from_pretrained(directory, config_filename=config_filename)
     for step in pipeline.steps:
         if isinstance(step, NormalizerProcessorStep):
             return {key: dict(stats) for key, stats in (step.stats or {}).items()}

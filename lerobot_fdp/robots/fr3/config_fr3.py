@@ -30,6 +30,9 @@ class FR3Config(RobotConfig):
     gripper_speed: float = 0.05  # m/s
     gripper_min_change: float = 0.005  # m; smaller gripper width changes are not sent
     home_joints: tuple[float, ...] = FR3_HOME
+    # Real backend: move (blocking, franky JointMotion) to home_joints in connect(), e.g. before recording
+    # with an fr3_* teleoperator, whose joint target starts at home. The sim backend always starts at home.
+    home_on_connect: bool = False
     # Real backend cameras (LeRobot camera configs: opencv / intelrealsense).
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
     # Sim backend cameras: names from ("wrist", "static"), rendered at sim_image_height x sim_image_width.

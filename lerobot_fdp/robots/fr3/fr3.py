@@ -71,6 +71,8 @@ class FR3(Robot):
 
     def connect(self, calibrate: bool = True) -> None:
         self.backend.connect()
+        if self.config.home_on_connect and self.config.backend == "real":
+            self.backend.reset(np.asarray(self.config.home_joints, dtype=float))
         for cam in self.cameras.values():
             cam.connect()
         self.guard.reset()
@@ -128,6 +130,9 @@ class FR3(Robot):
         self.guard.reset()
 
     def disconnect(self) -> None:
+        logger.info("%s safety guard summary: %d commands accepted, episode_failed=%s%s", self,
+                    self.guard.n_accepted, self.guard.episode_failed,
+                    f" ({self.guard.failure_reason})" if self.guard.failure_reason else "")
         for cam in self.cameras.values():
             if cam.is_connected:
                 cam.disconnect()

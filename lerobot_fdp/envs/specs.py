@@ -1,0 +1,49 @@
+"""Cheap, import-free facts about the simulated suites (used by configs and the recorder CLI).
+
+Dims are ``(n_robot, n_env, action_dim)``: robot state -> ``observation.state``, object/task state ->
+``observation.environment_state``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+SHIFTS = ("none", "color", "distractor", "occlusion")
+
+# Paper, appendix table "Environment specifications": Env. Obs. Dim. / Rob. Obs. Dim. / Action Dim.
+ADROIT_DIMS = {"door": (27, 12, 28), "hammer": (33, 13, 26), "pen": (24, 21, 24), "relocate": (30, 9, 30)}
+ADROIT_CAMERA_NAMES = ("top", "front", "wide", "corner")
+ADROIT_MAX_EPISODE_STEPS = 475  # the paper's "Max. Len." (gymnasium-robotics registers 200)
+ADROIT_FPS = 100  # 5 physics steps of 2 ms
+
+# Metaworld v3: 39-dim observation = hand xyz + gripper (4), two object poses (14), previous frame's
+# copy of those (18), goal (3). State = hand + gripper; env-state = object poses + goal.
+METAWORLD_DIMS = (4, 17, 4)
+METAWORLD_CAMERA_NAMES = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
+METAWORLD_MAX_EPISODE_STEPS = 500  # Metaworld's max_path_length
+METAWORLD_FPS = 80  # 5 physics steps of 2.5 ms
+METAWORLD_TASKS = (
+    "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
+    "button-press-topdown-wall-v3", "button-press-v3", "button-press-wall-v3", "coffee-button-v3",
+    "coffee-pull-v3", "coffee-push-v3", "dial-turn-v3", "disassemble-v3", "door-close-v3",
+    "door-lock-v3", "door-open-v3", "door-unlock-v3", "hand-insert-v3", "drawer-close-v3",
+    "drawer-open-v3", "faucet-open-v3", "faucet-close-v3", "hammer-v3", "handle-press-side-v3",
+    "handle-press-v3", "handle-pull-side-v3", "handle-pull-v3", "lever-pull-v3", "pick-place-wall-v3",
+    "pick-out-of-hole-v3", "pick-place-v3", "plate-slide-v3", "plate-slide-side-v3",
+    "plate-slide-back-v3", "plate-slide-back-side-v3", "peg-insert-side-v3", "peg-unplug-side-v3",
+    "soccer-v3", "stick-push-v3", "stick-pull-v3", "push-v3", "push-wall-v3", "push-back-v3",
+    "reach-v3", "reach-wall-v3", "shelf-place-v3", "sweep-into-v3", "sweep-v3", "window-open-v3",
+    "window-close-v3",
+)  # == metaworld.env_dict.ALL_V3_ENVIRONMENTS (checked by a test)
+
+
+def metaworld_task_names() -> tuple[str, ...]:
+    return METAWORLD_TASKS
+
+
+def check_choice(what: str, value: str, valid: Iterable[str]) -> str:
+    """Return ``value`` if it is one of ``valid``, else raise a ``ValueError`` naming both."""
+    valid = tuple(valid)
+    if value not in valid:
+        raise ValueError(f"Unknown {what} {value!r}; valid: {', '.join(valid)}")
+    return value

@@ -1,0 +1,183 @@
+"""``lerobot-fdp-record``: roll out a scripted expert and write a local LeRobotDataset v3.
+
+Example::
+
+    lerobot-fdp-record --env metaworld --task push-v3 --episodes 50 --cameras corner2 \\
+        --image-size 96 --output data/push [--repo-id local/push] [--seed 0] \\
+        [--shift none --shift-severity 1.0]
+
+Episodes use seeds ``seed, seed+1, ...`` (default 0; ``lerobot-eval`` starts at 1000, so the default
+demos never share an initial state with evaluation). Only successful episodes are written; the
+expert's success rate is printed. Features: ``observation.state``, ``observation.environment_state``,
+``observation.images.<cam>`` (dtype ``image``, stored in parquet), ``action``; plus the task string.
+Bad input (unknown env/task/camera/shift, an existing output folder) fails before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from lerobot_fdp.envs.specs import (  # noqa: E402
+    ADROIT_CAMERA_NAMES,
+    ADROIT_DIMS,
+    ADROIT_FPS,
+    ADROIT_MAX_EPISODE_STEPS,
+    METAWORLD_CAMERA_NAMES,
+    METAWORLD_DIMS,
+    METAWORLD_FPS,
+    METAWORLD_MAX_EPISODE_STEPS,
+    METAWORLD_TASKS,
+    SHIFTS,
+    check_choice,
+)
+
+SUITES = {
+    # env: (tasks, cameras, fps, max steps, robot_type)
+    "adroit": (tuple(ADROIT_DIMS), ADROIT_CAMERA_NAMES, ADROIT_FPS, ADROIT_MAX_EPISODE_STEPS, "adroit_hand"),
+    "metaworld": (METAWORLD_TASKS, METAWORLD_CAMERA_NAMES, METAWORLD_FPS, METAWORLD_MAX_EPISODE_STEPS, "sawyer"),
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="lerobot-fdp-record", description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="adroit", help="adroit | metaworld")
+    p.add_argument("--task", default="door", help="adroit: door|hammer|pen|relocate; metaworld: e.g. push-v3")
+    p.add_argument("--episodes", type=int, default=50, help="episodes to roll out (successful ones are kept)")
+    p.add_argument("--cameras", default="", help="comma-separated camera names (default: none)")
+    p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--output", required=True, help="dataset folder to create (must not exist)")
+    p.add_argument("--repo-id", default=None, help="default: local/<task>")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed")
+    p.add_argument("--shift", default="none", help="none|color|distractor|occlusion")
+    p.add_argument("--shift-severity", type=float, default=1.0)
+    p.add_argument("--noise", type=float, default=None, help="expert action-noise std (default: the expert's)")
+    p.add_argument("--max-steps", type=int, default=0, help="episode length (0: the suite's default)")
+    return p.parse_args(argv)
+
+
+def validate(args: argparse.Namespace) -> list[str]:
+    """Check every input before anything is written; returns the camera list."""
+    check_choice("env", args.env, SUITES)
+    tasks, cameras, *_ = SUITES[args.env]
+    check_choice(f"{args.env} task", args.task, tasks)
+    cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    for cam in cams:
+        check_choice(f"{args.env} camera", cam, cameras)
+    check_choice("shift", args.shift, SHIFTS)
+    if args.shift_severity < 0:
+        raise ValueError(f"--shift-severity must be >= 0, got {args.shift_severity}")
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.image_size < 1:
+        raise ValueError(f"--image-size must be >= 1, got {args.image_size}")
+    if Path(args.output).exists():
+        raise FileExistsError(f"Output folder {args.output!r} already exists; choose a new --output")
+    return cams
+
+
+def build_env(args: argparse.Namespace, cams: list[str]):
+    kwargs = dict(
+        task=args.task, cameras=tuple(cams), image_height=args.image_size, image_width=args.image_size,
+        terminate_on_success=True, shift=args.shift, shift_severity=args.shift_severity,
+    )
+    max_steps = args.max_steps or SUITES[args.env][3]
+    if args.env == "adroit":
+        from lerobot_fdp.envs.adroit import AdroitFDPEnv
+
+        return AdroitFDPEnv(max_episode_steps=max_steps, **kwargs)
+    from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv
+
+    return MetaworldFDPEnv(max_episode_steps=max_steps, **kwargs)
+
+
+def dataset_features(env, cams: list[str], image_size: int) -> dict:
+    n_robot = env.observation_space["agent_pos"].shape[0]
+    n_env = env.observation_space["environment_state"].shape[0]
+    n_act = env.action_space.shape[0]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (n_robot,), "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": (n_env,), "names": None},
+        "action": {"dtype": "float32", "shape": (n_act,), "names": None},
+    }
+    for cam in cams:
+        features[f"observation.images.{cam}"] = {
+            "dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"],
+        }
+    return features
+
+
+def rollout(env, expert, seed: int, cams: list[str]) -> tuple[list[dict], bool]:
+    """One episode -> (frames, success). A frame is the observation and the action taken from it."""
+    obs, _ = env.reset(seed=seed)
+    expert.reset(env, np.random.default_rng([seed, 12345]))
+    frames, success = [], False
+    while True:
+        action = expert.act(env)
+        frame = {
+            "observation.state": obs["agent_pos"].astype(np.float32),
+            "observation.environment_state": obs["environment_state"].astype(np.float32),
+            "action": np.asarray(action, dtype=np.float32),
+        }
+        for cam in cams:
+            frame[f"observation.images.{cam}"] = obs["pixels"][cam]
+        frames.append(frame)
+        obs, _, terminated, truncated, info = env.step(action)
+        success = success or bool(info["is_success"])
+        if terminated or truncated:
+            return frames, success
+
+
+def record(args: argparse.Namespace) -> dict:
+    cams = validate(args)
+    from tqdm import tqdm
+
+    from lerobot_fdp.experts import make_expert
+
+    expert = make_expert(args.env, args.task, args.noise)  # fails before writing if no expert
+    env = build_env(args, cams)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    fps = SUITES[args.env][2]
+    dataset = LeRobotDataset.create(
+        args.repo_id or f"local/{args.task}", fps, dataset_features(env, cams, args.image_size),
+        root=args.output, robot_type=SUITES[args.env][4], use_videos=False,
+    )
+    n_success = 0
+    bar = tqdm(range(args.seed, args.seed + args.episodes), desc=f"{args.env}/{args.task}", unit="ep")
+    try:
+        for seed in bar:
+            frames, success = rollout(env, expert, seed, cams)
+            if success:
+                n_success += 1
+                for frame in frames:
+                    dataset.add_frame({**frame, "task": env.task_description})
+                dataset.save_episode()
+            bar.set_postfix(success=f"{n_success}/{seed - args.seed + 1}")
+    finally:
+        dataset.finalize()
+        env.close()
+    rate = n_success / args.episodes
+    print(f"Expert success rate: {rate:.1%} ({n_success}/{args.episodes}); "
+          f"wrote {n_success} episodes to {args.output}")
+    return {"success_rate": rate, "episodes_written": n_success, "output": args.output}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        record(args)
+    except (ValueError, FileExistsError) as err:
+        print(f"lerobot-fdp-record: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""Checkpoints: exact round trips, self-contained residual checkpoints, pinned base statistics."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+from conftest import ACTION_DIM, random_batch, tiny_config
+from lerobot.configs.types import FeatureType, PolicyFeature
+from safetensors.torch import load_file
+
+from lerobot_fdp.checkpoints import load_normalizer_stats
+from lerobot_fdp.modeling_fdp import FDPPolicy
+from lerobot_fdp.processor_fdp import make_fdp_pre_post_processors
+
+OBS_KEYS = ("observation.state", "observation.environment_state", "observation.images.top")
+
+
+def trained(policy: FDPPolicy, steps: int = 3) -> FDPPolicy:
+    """A few optimizer steps with EMA, as lerobot-train runs them."""
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+    policy.train()
+    for step in range(steps):
+        loss, _ = policy.forward(random_batch(seed=step))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+    return policy
+
+
+def sampled_actions(policy: FDPPolicy) -> torch.Tensor:
+    policy.eval()
+    batch = {key: value for key, value in random_batch(seed=9).items() if key in OBS_KEYS}
+    noise = torch.randn(4, policy.config.horizon, ACTION_DIM, generator=torch.Generator().manual_seed(5))
+    return policy.predict_action_chunk(batch, noise=noise)
+
+
+def assert_exact_round_trip(policy: FDPPolicy, directory) -> FDPPolicy:
+    expected = sampled_actions(policy)
+    policy.save_pretrained(directory)
+    saved_keys = set(load_file(directory / "model.safetensors"))
+    assert saved_keys == set(policy.state_dict()), saved_keys ^ set(policy.state_dict())
+    loaded = FDPPolicy.from_pretrained(directory)
+    assert set(loaded.state_dict()) == saved_keys
+    assert torch.equal(sampled_actions(loaded), expected)
+    return loaded
+
+
+def test_base_round_trip_is_bit_exact_and_saves_the_ema_weights(tmp_path):
+    torch.manual_seed(0)
+    policy = trained(FDPPolicy(tiny_config(priority="prop,vision,env-state", ema_decay=0.5)))
+    policy.eval()  # EMA weights in
+    ema_weights = {k: v.clone() for k, v in policy.state_dict().items()}
+    assert_exact_round_trip(policy, tmp_path / "ckpt")
+    saved = load_file(tmp_path / "ckpt" / "model.safetensors")
+    assert all(torch.equal(saved[k], ema_weights[k]) for k in saved)
+
+
+@pytest.mark.parametrize(("composition", "zero_layer"), [("blockwise", "conv"), ("blockwise", "linear"), ("output", "conv")])
+def test_residual_checkpoint_is_self_contained(tmp_path, composition, zero_layer):
+    torch.manual_seed(0)
+    base = trained(FDPPolicy(tiny_config(priority="prop>vision,env-state")))
+    base.save_pretrained(tmp_path / "base")
+    fdp = FDPPolicy(
+        tiny_config(
+            priority="prop>vision,env-state",
+            phase="residual",
+            composition=composition,
+            zero_layer=zero_layer,
+            base_path=str(tmp_path / "base"),
+        )
+    )
+    trained(fdp)
+    shutil.rmtree(tmp_path / "base")  # the residual checkpoint must not need it any more
+    loaded = assert_exact_round_trip(fdp, tmp_path / "fdp")
+    assert loaded.config.base_path is None and loaded.config.base_source == str(tmp_path / "base")
+    base.eval()  # the saved base holds its EMA weights
+    base_weights = {k: v for k, v in loaded.state_dict().items() if k.startswith("base.")}
+    assert base_weights and all(torch.equal(v, base.state_dict()[k]) for k, v in base_weights.items())
+
+
+def test_base_checkpoint_whose_features_do_not_match_is_rejected(tmp_path):
+    FDPPolicy(tiny_config(priority="prop>vision")).save_pretrained(tmp_path / "base")
+    with pytest.raises(ValueError, match="observation.environment_state"):
+        FDPPolicy(tiny_config(priority="env-state>prop", phase="residual", base_path=str(tmp_path / "base")))
+    wider = tiny_config(priority="prop>vision", phase="residual", base_path=str(tmp_path / "base"))
+    wider.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (7,))
+    with pytest.raises(ValueError, match=r"observation\.state.*\[5\].*\[7\]|\[7\].*\[5\]"):
+        FDPPolicy(wider)
+
+
+def test_residual_architecture_flags_come_from_the_base(tmp_path):
+    FDPPolicy(tiny_config(n_layers=3)).save_pretrained(tmp_path / "base")
+    config = tiny_config(phase="residual", base_path=str(tmp_path / "base"), n_layers=12)
+    assert config.n_layers == 3  # n_layers=12 is the default: taken from the base
+    with pytest.raises(ValueError, match="n_layers=4 conflicts"):
+        tiny_config(phase="residual", base_path=str(tmp_path / "base"), n_layers=4)
+
+
+def _stats(offset: float) -> dict:
+    def vector(n):
+        return {
+            "min": torch.full((n,), -1.0 + offset),
+            "max": torch.full((n,), 1.0 + offset),
+            "mean": torch.full((n,), offset),
+            "std": torch.ones(n),
+        }
+
+    image = {k: torch.full((3, 1, 1), v + offset) for k, v in (("mean", 0.5), ("std", 0.2), ("min", 0), ("max", 1))}
+    return {
+        "observation.state": vector(5),
+        "observation.environment_state": vector(4),
+        "observation.images.top": image,
+        "action": vector(3),
+    }
+
+
+def test_residual_phase_normalises_with_the_base_statistics(tmp_path):
+    base_config = tiny_config(priority="prop>vision,env-state")
+    FDPPolicy(base_config).save_pretrained(tmp_path / "base")
+    preprocessor, _ = make_fdp_pre_post_processors(base_config, _stats(0.0))
+    preprocessor.save_pretrained(tmp_path / "base")
+
+    # The residual is trained on another dataset (few-shot adaptation) whose statistics differ.
+    config = tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(tmp_path / "base"))
+    preprocessor, postprocessor = make_fdp_pre_post_processors(config, _stats(3.0))
+    preprocessor.save_pretrained(tmp_path / "fdp")
+    stats = load_normalizer_stats(str(tmp_path / "fdp"))
+    for key in ("observation.state", "action"):  # the base's inputs and its action space
+        assert torch.equal(torch.as_tensor(stats[key]["min"]), torch.full((len(stats[key]["min"]),), -1.0)), key
+    for key in ("observation.environment_state", "observation.images.top"):  # residual-only: new data
+        assert torch.allclose(torch.as_tensor(stats[key]["mean"]).flatten()[0], torch.tensor(3.0 + (0.5 if "images" in key else 0.0)))
+    unnormalizer = postprocessor.steps[0]
+    assert torch.equal(torch.as_tensor(unnormalizer.stats["action"]["max"]), torch.ones(3))

@@ -1,0 +1,126 @@
+"""End to end through LeRobot's unchanged ``lerobot-train``: base phase, residual phase, reload, push."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import TINY_FLAGS, write_dataset
+
+from lerobot_fdp.checkpoints import load_normalizer_stats
+from lerobot_fdp.modeling_fdp import FDPPolicy
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+
+
+def train(dataset, output_dir, *flags, runner=None):
+    command = [
+        *(runner or [str(BIN / "lerobot-train")]),
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={dataset}",
+        "--policy.type=fdp",
+        "--policy.push_to_hub=false",
+        *TINY_FLAGS,
+        "--steps=12",
+        "--batch_size=8",
+        "--save_freq=12",
+        "--log_freq=4",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir={output_dir}",
+        *flags,
+    ]
+    return subprocess.run(command, capture_output=True, text=True, env=ENV, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def base_checkpoint(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "base"
+    result = train(tiny_dataset, out, "--policy.priority=prop>vision,env-state", "--policy.phase=base")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_base_then_residual_through_lerobot_train(base_checkpoint, tmp_path):
+    # The residual is trained on another dataset (a shifted camera): few-shot adaptation style.
+    shifted = write_dataset(tmp_path / "shifted", episodes=2, image_offset=0.3, seed=1)
+    out = tmp_path / "fdp"
+    result = train(
+        shifted,
+        out,
+        "--policy.priority=prop>vision,env-state",
+        "--policy.phase=residual",
+        f"--policy.base_path={base_checkpoint.parent}",  # checkpoints/last works too
+        "--policy.zero_layer=linear",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["phase"] == "residual" and config["base_path"] is None
+    assert config["n_layers"] == 2  # adopted from the base without repeating the flag
+
+    policy = FDPPolicy.from_pretrained(checkpoint)
+    base = FDPPolicy.from_pretrained(base_checkpoint)
+    for key, value in base.base.state_dict().items():
+        assert torch.equal(policy.base.state_dict()[key], value), key
+    # The frozen base sees the base's normalisation, not the shifted dataset's.
+    fdp_stats, base_stats = load_normalizer_stats(str(checkpoint)), load_normalizer_stats(str(base_checkpoint))
+    for key in ("observation.state", "action"):
+        assert torch.equal(torch.as_tensor(fdp_stats[key]["max"]), torch.as_tensor(base_stats[key]["max"]))
+    assert not torch.equal(  # a residual-only modality keeps the new dataset's statistics
+        torch.as_tensor(fdp_stats["observation.environment_state"]["mean"]),
+        torch.as_tensor(base_stats["observation.environment_state"]["mean"]),
+    )
+    frame = {
+        "observation.state": torch.zeros(1, 5),
+        "observation.environment_state": torch.zeros(1, 4),
+        "observation.images.top": torch.full((1, 3, 32, 32), 0.5),
+    }
+    assert policy.select_action(frame).shape == (1, 3)
+
+
+def test_bad_priority_fails_before_training_and_writes_nothing(tiny_dataset, tmp_path):
+    out = tmp_path / "bad"
+    result = train(tiny_dataset, out, "--policy.priority=prop>sound")
+    assert result.returncode != 0
+    assert "unknown modality 'sound'" in result.stderr
+    assert "observation.images.top" in result.stderr  # names what the dataset has
+    assert "Start offline training" not in result.stderr
+    assert not out.exists()
+
+
+def test_push_to_hub_uploads_a_self_contained_folder_and_card(base_checkpoint, tiny_dataset, tmp_path):
+    record = tmp_path / "hub.json"
+    result = train(
+        tiny_dataset,
+        tmp_path / "pushed",
+        "--policy.priority=prop>vision,env-state",
+        "--policy.phase=residual",
+        f"--policy.base_path={base_checkpoint}",
+        "--policy.push_to_hub=true",
+        "--policy.repo_id=someone/fdp-tiny",
+        runner=[sys.executable, str(Path(__file__).parent / "offline_hub.py"), str(record), "lerobot-train"],
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    uploads = [call for call in json.loads(record.read_text()) if call["call"] == "upload_folder"]
+    assert {call["repo_id"] for call in uploads} == {"someone/fdp-tiny"}
+    files = {name for call in uploads for name in call["files"]}
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "README.md",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= files
+    assert any(name.endswith("normalizer_processor.safetensors") for name in files)
+    card = next(call["card"] for call in uploads if call["card"])
+    assert "`prop>vision,env-state`" in card
+    assert "`observation.state`" in card and "block-wise" in card
+    assert "lerobot-eval --policy.path=someone/fdp-tiny" in card

@@ -1,0 +1,63 @@
+"""lerobot-fdp-record writes a LeRobotDataset that loads with the declared features."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import pytest
+import torch
+
+from lerobot_fdp.record import main
+
+
+def test_record_metaworld_dataset_loads(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "reach"
+    rc = main(["--env", "metaworld", "--task", "reach-v3", "--episodes", "2", "--cameras", "corner2",
+               "--image-size", "32", "--output", str(out), "--repo-id", "local/reach", "--seed", "0"])
+    assert rc == 0
+    ds = LeRobotDataset("local/reach", root=out)
+    assert ds.num_episodes == 2 and ds.fps == 80
+    assert ds.features["observation.images.corner2"]["dtype"] == "image"
+    item = ds[0]
+    assert item["observation.state"].shape == (4,)
+    assert item["observation.environment_state"].shape == (17,)
+    assert item["action"].shape == (4,)
+    assert item["observation.images.corner2"].shape == (3, 32, 32)
+    assert item["task"].startswith("Metaworld reach")
+    assert torch.isfinite(item["action"]).all()
+
+
+def test_record_under_shift(tmp_path):
+    out = tmp_path / "reach_color"
+    assert main(["--env", "metaworld", "--task", "reach-v3", "--episodes", "1", "--cameras", "topview",
+                 "--image-size", "32", "--output", str(out), "--shift", "color"]) == 0
+    assert (out / "meta" / "info.json").exists()
+
+
+@pytest.mark.parametrize(
+    "flags, bad",
+    [
+        (["--task", "opendoor"], "opendoor"),
+        (["--cameras", "top,eye"], "eye"),
+        (["--shift", "blur"], "blur"),
+        (["--env", "robosuite"], "robosuite"),
+    ],
+)
+def test_bad_input_fails_clearly_and_writes_nothing(tmp_path, capsys, flags, bad):
+    out = tmp_path / "ds"
+    assert main(["--output", str(out), *flags]) == 2
+    err = capsys.readouterr().err
+    assert bad in err and "valid" in err
+    assert not out.exists()
+
+
+def test_existing_output_fails_and_is_untouched(tmp_path, capsys):
+    out = tmp_path / "exists"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    assert main(["--env", "metaworld", "--task", "reach-v3", "--output", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]

@@ -1,0 +1,72 @@
+"""Visual shifts change the image, never the simulated state, and are seeded."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from lerobot_fdp.envs.adroit import AdroitFDPEnv
+from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv
+
+
+def _rollout(env, steps, seed=5):
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(0)
+    images, states = [obs["pixels"]["front"]], []
+    for _ in range(steps):
+        obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        images.append(obs["pixels"]["front"])
+        states.append(np.concatenate([env.data.qpos, env.data.qvel]).copy())
+    return np.stack(images), np.stack(states)
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, terminate_on_success=False)
+    out = _rollout(env, 40)
+    env.close()
+    return out
+
+
+@pytest.mark.parametrize("shift", ["color", "distractor", "occlusion"])
+def test_shift_changes_image_not_state(shift, baseline):
+    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, shift=shift,
+                       shift_severity=1.0, terminate_on_success=False)
+    images, states = _rollout(env, 40)
+    np.testing.assert_array_equal(states, baseline[1])
+    assert (images != baseline[0]).any(axis=(1, 2, 3)).sum() >= (1 if shift == "occlusion" else 41)
+    images2, _ = _rollout(env, 40)  # same seed -> same shifted frames
+    np.testing.assert_array_equal(images, images2)
+    env.close()
+
+
+def test_occlusion_is_intermittent(baseline):
+    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, shift="occlusion",
+                       shift_severity=2.0, terminate_on_success=False)
+    images, _ = _rollout(env, 40)
+    occluded = (images != baseline[0]).any(axis=(1, 2, 3))
+    assert 0 < occluded.sum() < len(occluded)
+    env.close()
+
+
+def test_none_shift_is_identity(baseline):
+    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, terminate_on_success=False)
+    np.testing.assert_array_equal(_rollout(env, 40)[0], baseline[0])
+    env.close()
+
+
+def test_metaworld_color_shift_state_identical():
+    def run(shift):
+        env = MetaworldFDPEnv("push-v3", cameras=("corner2",), image_height=48, image_width=48, shift=shift)
+        obs, _ = env.reset(seed=2)
+        for _ in range(10):
+            obs, *_ = env.step(np.array([0.5, 0.2, -0.1, 1.0], np.float32))
+        out = obs["pixels"]["corner2"], np.concatenate([env.data.qpos, env.data.qvel])
+        env.close()
+        return out
+
+    (img_a, s_a), (img_b, s_b) = run("none"), run("color")
+    np.testing.assert_array_equal(s_a, s_b)
+    assert not np.array_equal(img_a, img_b)
