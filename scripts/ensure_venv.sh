@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Create .venv (Python >= 3.12) and install the project with its test extras, when missing or when
+# pyproject.toml changed since the last install. Prints the venv's python path on stdout.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+find_python() {
+    local candidate
+    for candidate in "${PYTHON:-}" python3.12 python3.13 "$HOME"/.pyenv/versions/3.12*/bin/python3.12 python3; do
+        [ -n "$candidate" ] || continue
+        if "$candidate" -c 'import sys; sys.exit(sys.version_info < (3, 12))' >/dev/null 2>&1; then
+            echo "$candidate"
+            return 0
+        fi
+    done
+    echo "No Python >= 3.12 found; set PYTHON=/path/to/python3.12" >&2
+    return 1
+}
+
+stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
+if [ ! -x .venv/bin/python ]; then
+    python=$(find_python)
+    echo "Creating .venv with $python" >&2
+    "$python" -m venv .venv
+fi
+if [ ! -f "$stamp" ]; then
+    echo "Installing lerobot_policy_fdp[test] into .venv (first run downloads torch, a few minutes)" >&2
+    .venv/bin/python -m pip install -q --upgrade pip >&2
+    .venv/bin/python -m pip install -q -e ".[test]" >&2
+    rm -f .venv/.installed-*
+    touch "$stamp"
+fi
+echo "$PWD/.venv/bin/python"
