@@ -80,6 +80,9 @@ class FDPConfig(PreTrainedConfig):
     # Set once the base's weights live inside this policy (a saved residual checkpoint): the
     # checkpoint then no longer needs ``base_path`` to exist. Records where the base came from.
     base_source: str | None = None
+    # "last": base_path is the checkpoint to use; "validation": base_path is a base run whose
+    # checkpoints were validated (--dataset.eval_split, --eval_steps) and the best one is taken.
+    base_selection: str = "last"
     poco_weight: float = 0.1
     cfg_drop_prob: float = 0.2
     cfg_weight: float = 0.1
@@ -127,6 +130,7 @@ class FDPConfig(PreTrainedConfig):
         _check_choice("composition", self.composition, COMPOSITIONS)
         _check_choice("zero_layer", self.zero_layer, ZERO_LAYERS)
         _check_choice("final_layer_init", self.final_layer_init, ("gaussian", "zero"))
+        _check_choice("base_selection", self.base_selection, ("last", "validation"))
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 f"n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
@@ -139,6 +143,10 @@ class FDPConfig(PreTrainedConfig):
         if self.phase == "residual" and not self.base_path and not self._base_embedded:
             raise ValueError("phase=residual needs --policy.base_path=<base checkpoint dir or hub id>.")
         if self.phase == "residual" and self.base_path and not self._base_embedded:
+            if self.base_selection == "validation":
+                from lerobot_fdp.selection import best_checkpoint
+
+                self.base_path, self.base_selection = str(best_checkpoint(self.base_path)), "last"
             self._adopt_base_architecture()
 
     # --- derived ----------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from lerobot_fdp.configuration_fdp import FDPConfig
 from lerobot_fdp.denoiser import ConditionalDiT
 from lerobot_fdp.hub import build_model_card
 from lerobot_fdp.residual import BlockwiseResidual
+from lerobot_fdp.selection import ValidationLoss, write_validation_loss
 
 
 class FDPPolicy(PreTrainedPolicy):
@@ -39,6 +40,7 @@ class FDPPolicy(PreTrainedPolicy):
         self.config = config
         self._ema: EMAModel | None = None
         self._ema_active = False
+        self._validation = ValidationLoss()
 
         priority = config.resolved_priority
         features = config.input_features
@@ -157,6 +159,8 @@ class FDPPolicy(PreTrainedPolicy):
         noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
         predicted = self._training_noise(noisy_actions, timesteps, observations)
         loss = F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2))
+        if not self.training:  # lerobot-train's held-out evaluation (--dataset.eval_split)
+            self._validation.add(loss.mean())
         return (loss.mean() if reduction == "mean" else loss), None
 
     @torch.no_grad()
@@ -200,11 +204,15 @@ class FDPPolicy(PreTrainedPolicy):
         if self.config.phase == "residual":
             self.base.eval()
         self._set_ema_weights(not mode)
+        if mode:
+            self._validation.close_round()
         return self
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         with self._ema_weights():
             super()._save_pretrained(save_directory, state_dict=state_dict)
+        if self._validation.last is not None:
+            write_validation_loss(save_directory, self._validation.last)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         return build_model_card(self.config, dataset_repo_id, license=license, tags=tags)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -40,11 +41,48 @@ def train(dataset, output_dir, *flags, runner=None):
 
 
 @pytest.fixture(scope="module")
-def base_checkpoint(tiny_dataset, tmp_path_factory):
+def base_run(tiny_dataset, tmp_path_factory):
+    """A base run validated on a held-out episode before each of its three checkpoints."""
     out = tmp_path_factory.mktemp("runs") / "base"
-    result = train(tiny_dataset, out, "--policy.priority=prop>vision,env-state", "--policy.phase=base")
+    result = train(
+        tiny_dataset,
+        out,
+        "--policy.priority=prop>vision,env-state",
+        "--policy.phase=base",
+        "--dataset.eval_split=0.25",
+        "--eval_steps=4",
+        "--save_freq=4",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
-    return out / "checkpoints" / "last" / "pretrained_model"
+    return out, result.stderr
+
+
+@pytest.fixture(scope="module")
+def base_checkpoint(base_run):
+    return base_run[0] / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_residual_phase_picks_the_base_checkpoint_with_the_lowest_validation_loss(base_run, tiny_dataset, tmp_path):
+    run_dir, log = base_run
+    logged = {int(step): float(loss) for step, loss in re.findall(r"step (\d+): eval_loss=([0-9.]+)", log)}
+    assert sorted(logged) == [4, 8, 12]
+    for step, loss in logged.items():
+        saved = json.loads((run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model" / "validation.json").read_text())
+        assert round(saved["validation_loss"], 4) == loss
+    result = train(
+        tiny_dataset,
+        tmp_path / "fdp",
+        "--policy.priority=prop>vision,env-state",
+        "--policy.phase=residual",
+        f"--policy.base_path={run_dir}",
+        "--policy.base_selection=validation",
+        "--steps=2",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    best = min(logged, key=logged.get)
+    assert f"step {best:06d} has the lowest validation loss" in result.stdout + result.stderr
+    config = json.loads((tmp_path / "fdp" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["base_source"].endswith(f"{best:06d}/pretrained_model")
 
 
 def test_base_then_residual_through_lerobot_train(base_checkpoint, tmp_path):
@@ -124,3 +162,37 @@ def test_push_to_hub_uploads_a_self_contained_folder_and_card(base_checkpoint, t
     assert "`prop>vision,env-state`" in card
     assert "`observation.state`" in card and "block-wise" in card
     assert "lerobot-eval --policy.path=someone/fdp-tiny" in card
+
+
+def test_record_train_and_evaluate_with_lerobot_eval(tmp_path):
+    """The project's recorder writes demos, lerobot-train fits them, lerobot-eval rolls out in MuJoCo."""
+    data = tmp_path / "reach"
+    record = subprocess.run(
+        [str(BIN / "lerobot-fdp-record"), "--env", "metaworld", "--task", "reach-v3", "--episodes", "2"]
+        + ["--cameras", "corner2", "--image-size", "32", "--output", str(data)],
+        capture_output=True, text=True, env=ENV, timeout=300,
+    )
+    assert record.returncode == 0, record.stderr[-3000:]
+    assert "Expert success rate" in record.stdout + record.stderr
+    result = train(data, tmp_path / "base", "--policy.priority=prop>vision", "--dataset.repo_id=local/reach")
+    assert result.returncode == 0, result.stderr[-3000:]
+    evaluation = subprocess.run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={tmp_path / 'base' / 'checkpoints' / 'last' / 'pretrained_model'}",
+            "--policy.device=cpu",
+            "--env.type=fdp_metaworld",
+            "--env.task=reach-v3",
+            "--env.cameras=corner2",
+            "--env.image_size=32",
+            "--env.episode_length=24",
+            "--env.shift=occlusion",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        capture_output=True, text=True, env=ENV, timeout=300,
+    )
+    assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["pc_success"] <= 100.0
