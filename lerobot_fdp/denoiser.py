@@ -10,8 +10,8 @@ from lerobot_fdp.encoders import ObservationEncoder
 
 
 class ConditionalDiT(nn.Module):
-    """``eps(x_t, y, t)``: ``encode`` maps observations to a conditioning vector (once per chunk),
-    ``forward`` predicts the noise. (B, H, A), (B,), (B, C) -> (B, H, A)."""
+    """``eps(x_t, y, t)``: ``encode`` maps observations to a conditioning vector (B, D), once per
+    chunk; ``forward`` predicts the noise. (B, H, A), (B,), (B, D) -> (B, H, A)."""
 
     def __init__(
         self,
@@ -38,7 +38,7 @@ class ConditionalDiT(nn.Module):
         )
 
     def encode(self, observations: dict[str, Tensor], drop: dict[str, Tensor] | None = None) -> Tensor:
-        return self.encoder(observations, drop)
+        return self.dit.embed_condition(self.encoder(observations, drop))
 
     def forward(
         self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None

@@ -100,11 +100,12 @@ class FinalLayer(nn.Module):
 
 
 class ActionDiT(nn.Module):
-    """Noise predictor over an action chunk: ``eps(x_t, t, cond)``. (B, H, A), (B,), (B, C) -> (B, H, A).
+    """Noise predictor over an action chunk: ``eps(x_t, t, cond)``. (B, H, A), (B,), (B, D) -> (B, H, A).
 
-    Tokens are the H noisy actions; the conditioning ``c = emb(t) + W cond`` drives every block's
-    AdaLN. ``block_residuals`` (one (B, H, D) tensor per block) are added to the block outputs:
-    the hook for FDP's block-wise composition.
+    Tokens are the H noisy actions; the conditioning ``c = emb(t) + W y`` drives every block's
+    AdaLN, where ``cond = W y = embed_condition(y)`` is computed once per action chunk.
+    ``block_residuals`` (one (B, H, D) tensor per block) are added to the block outputs: the hook
+    for FDP's block-wise composition.
     """
 
     def __init__(
@@ -130,10 +131,14 @@ class ActionDiT(nn.Module):
         nn.init.xavier_uniform_(self.action_embed.weight)
         nn.init.zeros_(self.action_embed.bias)
 
+    def embed_condition(self, observations: Tensor) -> Tensor:
+        """Observation encoding (B, C) -> its share of the AdaLN conditioning (B, D)."""
+        return self.cond_embed(observations)
+
     def forward(
         self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
     ) -> Tensor:
-        c = self.time_embed(timesteps) + self.cond_embed(cond)
+        c = self.time_embed(timesteps) + cond
         h = self.action_embed(x) + self.pos_embed
         for index, block in enumerate(self.blocks):
             h = block(h, c)

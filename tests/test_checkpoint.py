@@ -134,3 +134,22 @@ def test_residual_phase_normalises_with_the_base_statistics(tmp_path):
         assert torch.allclose(torch.as_tensor(stats[key]["mean"]).flatten()[0], torch.tensor(3.0 + (0.5 if "images" in key else 0.0)))
     unnormalizer = postprocessor.steps[0]
     assert torch.equal(torch.as_tensor(unnormalizer.stats["action"]["max"]), torch.ones(3))
+
+
+def test_adapting_an_fdp_checkpoint_starts_from_its_base_and_residual(tmp_path):
+    torch.manual_seed(0)
+    FDPPolicy(tiny_config(priority="prop>vision,env-state")).save_pretrained(tmp_path / "base")
+    fdp = trained(
+        FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(tmp_path / "base")))
+    )
+    fdp.save_pretrained(tmp_path / "fdp")
+    fdp.eval()
+    adapted = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(tmp_path / "fdp")))
+    assert all(torch.equal(v, fdp.state_dict()[k]) for k, v in adapted.state_dict().items())
+    assert not any(p.requires_grad for p in adapted.base.parameters())
+    with pytest.raises(ValueError, match="composition=blockwise"):
+        FDPPolicy(
+            tiny_config(
+                priority="prop>vision,env-state", phase="residual", composition="output", base_path=str(tmp_path / "fdp")
+            )
+        )

@@ -1,0 +1,95 @@
+"""The evidence benchmark: record demos, train every method with one budget, evaluate with lerobot-eval.
+
+Low-dimensional comparison (all methods, both priority orders), e.g. Adroit Door:
+
+    .venv/bin/python benchmarks/evidence.py --root runs/evidence --env adroit --task door \\
+        --demos 10 25 --seeds 0 1 2 --priorities "prop>env-state" "env-state>prop"
+
+Vision task (state + camera only), robustness to shifts and few-shot adaptation on 5 shifted demos:
+
+    .venv/bin/python benchmarks/evidence.py --root runs/evidence --env adroit --task door \\
+        --cameras top --demos 25 --seeds 0 1 2 --methods dp_dit fdp_blockwise \\
+        --priorities "prop>vision" "vision>prop" --shifts none color distractor occlusion --adapt 5
+
+Finished steps are skipped, so rerunning the same command resumes. Results accumulate in
+``<root>/results.json``; ``results.md`` and ``results.png`` are rewritten after every evaluation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lerobot_fdp.experiments import METHODS, PRIORITY_FREE, Budget, Runner, Task, markdown_table, plot, summarise
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", type=Path, default=Path("runs/evidence"))
+    parser.add_argument("--env", default="adroit", choices=("adroit", "metaworld"))
+    parser.add_argument("--task", default="door")
+    parser.add_argument("--cameras", default="", help="comma-separated cameras; empty: low-dimensional")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--demos", type=int, nargs="+", default=[10, 25])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--priorities", nargs="+", default=["prop>env-state", "env-state>prop"])
+    parser.add_argument("--shifts", nargs="+", default=["none"])
+    parser.add_argument("--adapt", type=int, default=0, help="shifted demos for few-shot adaptation (0: none)")
+    parser.add_argument("--steps", type=int, default=Budget.steps)
+    parser.add_argument("--batch-size", type=int, default=Budget.batch_size)
+    parser.add_argument("--dim", type=int, default=Budget.dim_model)
+    parser.add_argument("--layers", type=int, default=Budget.n_layers)
+    parser.add_argument("--heads", type=int, default=Budget.n_heads)
+    parser.add_argument("--episodes", type=int, default=Budget.eval_episodes)
+    parser.add_argument("--episode-length", type=int, default=0)
+    args = parser.parse_args()
+
+    budget = Budget(args.steps, args.batch_size, args.dim, args.layers, args.heads, args.episodes)
+    runner = Runner(args.root, budget)
+    task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length)
+    results_file = args.root / "results.json"
+    results = json.loads(results_file.read_text()) if results_file.exists() else []
+    done = {(r["task"], r["demos"], r["seed"], r["method"], r["priority"], r["shift"]) for r in results}
+
+    def record_result(demos, seed, method, priority, shift, checkpoint, run_dir):
+        key = (task.name, demos, seed, method, priority, shift)
+        if key in done:
+            return
+        out = run_dir / "eval" / f"{method}-{priority.replace('>', '_gt_') or 'joint'}-{shift}"
+        overall = runner.evaluate(task, checkpoint, out, shift)
+        train_s = json.loads((checkpoint.parent.parent.parent / "wall_time.json").read_text())["train_s"]
+        eval_s = json.loads((out / "wall_time.json").read_text())["eval_s"]
+        results.append(
+            dict(zip(("task", "demos", "seed", "method", "priority", "shift"), key, strict=True))
+            | {"success": overall["pc_success"], "episodes": overall["n_episodes"], "train_s": train_s, "eval_s": eval_s}
+        )
+        done.add(key)
+        results_file.write_text(json.dumps(results, indent=1))
+        summary = summarise(results)
+        (args.root / "results.md").write_text(markdown_table(summary) + "\n")
+        plot(summary, args.root / "results.png")
+        print(f"{key}: {overall['pc_success']:.1f}% success", flush=True)
+
+    for demos in args.demos:
+        for seed in args.seeds:
+            data = runner.record(task, demos, seed)
+            run_dir = args.root / task.name / f"{demos}demos" / f"seed{seed}"
+            for method in args.methods:
+                priorities = [""] if method in PRIORITY_FREE else args.priorities
+                for priority in priorities:
+                    checkpoint = runner.train_method(task, data, run_dir, method, priority or args.priorities[0])
+                    for shift in args.shifts:
+                        record_result(demos, seed, method, priority, shift, checkpoint, run_dir)
+                    if args.adapt and method in ("dp_dit", "fdp_blockwise"):
+                        for shift in (s for s in args.shifts if s != "none"):
+                            shifted = runner.record(task, args.adapt, seed, shift=shift)
+                            tag = f"{method}-{(priority or 'joint').replace('>', '_gt_')}-adapt-{shift}"
+                            adapted = runner.adapt(task, checkpoint, shifted, run_dir / tag, method)
+                            record_result(demos, seed, f"{method}_adapted", priority, shift, adapted, run_dir)
+    print(markdown_table(summarise(results)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""Success rate of a scripted expert over seeded episodes (no rendering, recorder's seeding).
+
+    python benchmarks/experts_success.py --env adroit --task door --episodes 50 [--seed 0] [-v]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import warnings
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from lerobot_fdp.experts import make_expert  # noqa: E402
+from lerobot_fdp.record import SUITES  # noqa: E402
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default="adroit")
+    p.add_argument("--task", default="door")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-v", "--verbose", action="store_true", help="one line per episode")
+    args = p.parse_args()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if args.env == "adroit":
+            from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
+        else:
+            from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
+        env = Env(task=args.task, max_episode_steps=SUITES[args.env][3])
+    expert = make_expert(args.env, args.task)
+    n_ok, t0 = 0, time.time()
+    for seed in range(args.seed, args.seed + args.episodes):
+        env.reset(seed=seed)
+        expert.reset(env, np.random.default_rng([seed, 12345]))  # as lerobot_fdp.record.rollout
+        while True:
+            _, _, terminated, truncated, info = env.step(expert.act(env))
+            if terminated or truncated:
+                break
+        n_ok += bool(info["is_success"])
+        if args.verbose:
+            extra = expert.debug(env) if hasattr(expert, "debug") else ""
+            print(f"seed {seed}: success={info['is_success']} {extra}", flush=True)
+    dt = time.time() - t0
+    print(f"{args.env}/{args.task}: success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "
+          f"({dt / args.episodes:.2f} s/episode)")
+    env.close()
+
+
+if __name__ == "__main__":
+    main()

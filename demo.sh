@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The main demo: record Door demos, train FDP and DP-DiT, evaluate with lerobot-eval (creates .venv on first use).
+set -euo pipefail
+cd "$(dirname "$0")"
+python=$(bash scripts/ensure_venv.sh)
+export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl} WANDB_MODE=disabled
+exec "$python" examples/demo.py "$@"

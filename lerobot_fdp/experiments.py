@@ -1,0 +1,288 @@
+"""A resumable experiment runner over LeRobot's real CLIs: record demos with the project's experts,
+train every method with ``lerobot-train`` under one budget, evaluate with ``lerobot-eval``.
+
+Used by ``examples/demo.py`` (small, end to end) and ``benchmarks/evidence.py`` (the published
+tables). Every step is a subprocess of the real command; a step whose output already exists is
+not run again, so an interrupted benchmark resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+# Methods: how each one is trained. FDP variants and PoCo share one base run per priority.
+METHODS = ("dp_dit", "diffusion", "poco", "cfg", "fdp_output", "fdp_blockwise")
+LABELS = {
+    "dp_dit": "DP-DiT",
+    "diffusion": "LeRobot diffusion (UNet)",
+    "poco": "PoCo (lambda=0.1)",
+    "cfg": "CFG (w=0.1)",
+    "fdp_output": "FDP output",
+    "fdp_blockwise": "FDP blockwise",
+    "fdp_blockwise_adapted": "FDP blockwise + 5 shifted demos",
+    "dp_dit_adapted": "DP-DiT + 5 shifted demos",
+}
+PRIORITY_FREE = ("dp_dit", "diffusion")  # methods that condition jointly: no priority order
+
+
+@dataclass
+class Budget:
+    """The same for every trained network: steps, batch and model size."""
+
+    steps: int = 2000
+    batch_size: int = 64
+    dim_model: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    eval_episodes: int = 50
+    eval_batch: int = 10
+    validation_every: int = 0  # base runs: validate and checkpoint every N steps (0: steps // 4)
+
+    def fdp_flags(self) -> list[str]:
+        return [
+            f"--policy.dim_model={self.dim_model}",
+            f"--policy.n_layers={self.n_layers}",
+            f"--policy.n_heads={self.n_heads}",
+        ]
+
+
+@dataclass
+class Task:
+    env: str  # "adroit" | "metaworld"
+    name: str  # "door", "push-v3", ...
+    cameras: str = ""
+    image_size: int = 64
+    priorities: tuple[str, ...] = ("prop>env-state", "env-state>prop")
+    episode_length: int = 0  # 0: the suite's default
+
+    @property
+    def env_type(self) -> str:
+        return "adroit" if self.env == "adroit" else "fdp_metaworld"
+
+
+@dataclass
+class Runner:
+    root: Path
+    budget: Budget = field(default_factory=Budget)
+    verbose: bool = True
+
+    # --- steps ------------------------------------------------------------------------------
+
+    def record(self, task: Task, episodes: int, seed: int, shift: str = "none") -> Path:
+        out = self.root / task.name / "data" / f"{episodes}demos-seed{seed}-{shift}"
+        if (out / "meta" / "info.json").exists():
+            return out
+        command = [
+            str(BIN / "lerobot-fdp-record"),
+            *("--env", task.env, "--task", task.name, "--episodes", str(episodes)),
+            *("--image-size", str(task.image_size), "--seed", str(100_000 * (seed + 1))),
+            *("--shift", shift, "--output", str(out), "--repo-id", f"local/{task.name}"),
+        ]
+        if task.cameras:
+            command += ["--cameras", task.cameras]
+        if task.episode_length:
+            command += ["--max-steps", str(task.episode_length)]
+        self._run(command, out.parent / f"{out.name}.record.log", out)
+        return out
+
+    def train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False) -> Path:
+        checkpoint = run / "checkpoints" / "last" / "pretrained_model"
+        if (checkpoint / "model.safetensors").exists():
+            return checkpoint
+        every = self.budget.validation_every or max(self.budget.steps // 4, 1)
+        command = [
+            str(BIN / "lerobot-train"),
+            f"--dataset.repo_id=local/{task.name}",
+            f"--dataset.root={data}",
+            f"--steps={self.budget.steps}",
+            f"--batch_size={self.budget.batch_size}",
+            f"--save_freq={every if validated else self.budget.steps}",
+            "--log_freq=100",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            f"--output_dir={run}",
+            *flags,
+        ]
+        if validated:
+            command += ["--dataset.eval_split=0.1", f"--eval_steps={every}"]
+        started = time.time()
+        self._run(command, run.parent / f"{run.name}.train.log", run)
+        (run / "wall_time.json").write_text(json.dumps({"train_s": time.time() - started}))
+        return checkpoint
+
+    def evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str = "none") -> dict:
+        info = out / "eval_info.json"
+        if info.exists():
+            return json.loads(info.read_text())["overall"]
+        command = [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            f"--env.type={task.env_type}",
+            f"--env.task={task.name}",
+            f"--env.image_size={task.image_size}",
+            f"--env.shift={shift}",
+            f"--eval.n_episodes={self.budget.eval_episodes}",
+            f"--eval.batch_size={self.budget.eval_batch}",
+            "--eval.use_async_envs=false",
+            f"--output_dir={out}",
+        ]
+        if task.cameras:
+            command.append(f"--env.cameras={task.cameras}")
+        if task.episode_length:
+            command.append(f"--env.episode_length={task.episode_length}")
+        started = time.time()
+        self._run(command, out.parent / f"{out.name}.eval.log", out)
+        overall = json.loads(info.read_text())["overall"]
+        (out / "wall_time.json").write_text(json.dumps({"eval_s": time.time() - started}))
+        return overall
+
+    # --- methods ----------------------------------------------------------------------------
+
+    def train_method(self, task: Task, data: Path, run_dir: Path, method: str, priority: str) -> Path:
+        """Train ``method`` (FDP and PoCo reuse the base run of their priority) and return its checkpoint."""
+        budget = self.budget.fdp_flags()
+        joint = priority.replace(">", ",")
+        if method == "dp_dit":
+            return self.train(task, data, run_dir / "dp_dit", ["--policy.type=fdp", f"--policy.priority={joint}", *budget])
+        if method == "diffusion":
+            return self.train(task, data, run_dir / "diffusion", self.diffusion_flags())
+        tag = priority.replace(">", "_gt_").replace(",", "+")
+        if method == "cfg":
+            flags = ["--policy.type=fdp", f"--policy.priority={priority}", "--policy.phase=cfg", *budget]
+            return self.train(task, data, run_dir / f"cfg-{tag}", flags)
+        base_run = run_dir / f"base-{tag}"
+        self.train(task, data, base_run, ["--policy.type=fdp", f"--policy.priority={priority}", *budget], validated=True)
+        composition = {"poco": "poco", "fdp_output": "output", "fdp_blockwise": "blockwise"}[method]
+        flags = [
+            "--policy.type=fdp",
+            f"--policy.priority={priority}",
+            "--policy.phase=residual",
+            f"--policy.composition={composition}",
+            f"--policy.base_path={base_run}",
+            "--policy.base_selection=validation",
+        ]
+        return self.train(task, data, run_dir / f"{method}-{tag}", flags)
+
+    def adapt(self, task: Task, checkpoint: Path, data: Path, run: Path, method: str) -> Path:
+        """Few-shot adaptation on shifted demos: FDP fine-tunes only its residual (the base stays
+        frozen and keeps its normalisation); DP-DiT fine-tunes the whole network."""
+        steps = max(self.budget.steps // 4, 1)
+        if method.startswith("fdp"):
+            trained = json.loads((checkpoint / "config.json").read_text())
+            flags = [
+                "--policy.type=fdp",
+                f"--policy.priority={trained['priority']}",
+                "--policy.phase=residual",
+                f"--policy.composition={trained['composition']}",
+                f"--policy.zero_layer={trained['zero_layer']}",
+                f"--policy.base_path={checkpoint}",  # a residual checkpoint: its residual is fine-tuned
+            ]
+        else:
+            flags = [f"--policy.path={checkpoint}"]
+        saved, self.budget.steps = self.budget.steps, steps
+        try:
+            return self.train(task, data, run, flags)
+        finally:
+            self.budget.steps = saved
+
+    def diffusion_flags(self) -> list[str]:
+        """LeRobot's UNet diffusion policy at FDP's horizons and sampler, with untrained encoders."""
+        return [
+            "--policy.type=diffusion",
+            "--policy.pretrained_backbone_weights=null",
+            "--policy.use_group_norm=true",
+            "--policy.crop_shape=null",
+            "--policy.horizon=16",
+            "--policy.n_action_steps=8",
+            "--policy.noise_scheduler_type=DDIM",
+            "--policy.num_inference_steps=8",
+        ]
+
+    # --- plumbing ---------------------------------------------------------------------------
+
+    def _run(self, command: list[str], log: Path, output: Path) -> None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        if self.verbose:
+            print(f"$ {' '.join(command)}", flush=True)
+        with open(log, "w") as handle:
+            result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=ENV)
+        if result.returncode != 0:
+            tail = log.read_text()[-2500:]
+            raise RuntimeError(f"Command failed ({result.returncode}), log {log}:\n{tail}")
+
+
+# --- reporting ------------------------------------------------------------------------------
+
+
+def summarise(results: list[dict]) -> dict[tuple, dict]:
+    """Mean and std of success (%) over seeds for each (task, demos, method, priority, shift)."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for row in results:
+        groups[(row["task"], row["demos"], row["method"], row["priority"], row["shift"])].append(row)
+    summary = {}
+    for key, rows in groups.items():
+        rates = [row["success"] for row in rows]
+        summary[key] = {
+            "mean": statistics.fmean(rates),
+            "std": statistics.pstdev(rates) if len(rates) > 1 else 0.0,
+            "seeds": len(rows),
+            "train_min": statistics.fmean(row["train_s"] for row in rows) / 60,
+            "eval_min": statistics.fmean(row["eval_s"] for row in rows) / 60,
+        }
+    return summary
+
+
+def markdown_table(summary: dict[tuple, dict]) -> str:
+    lines = [
+        "| task | demos | method | priority | shift | success % (mean ± std) | seeds | train min/run | eval min/run |",
+        "|---|---:|---|---|---|---:|---:|---:|---:|",
+    ]
+    for (task, demos, method, priority, shift), value in sorted(summary.items()):
+        lines.append(
+            f"| {task} | {demos} | {LABELS.get(method, method)} | {priority or '-'} | {shift} "
+            f"| {value['mean']:.1f} ± {value['std']:.1f} | {value['seeds']} "
+            f"| {value['train_min']:.1f} | {value['eval_min']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(summary: dict[tuple, dict], path: Path) -> None:
+    """Success vs demos (default scene) and success per shift, one bar group per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_demos, ax_shift) = plt.subplots(1, 2, figsize=(13, 4.5))
+    by_method: dict[str, list] = defaultdict(list)
+    for (task, demos, method, priority, shift), value in sorted(summary.items()):
+        label = f"{task} {LABELS.get(method, method)} {priority}".strip()
+        if shift == "none":
+            by_method[label].append((demos, value["mean"], value["std"]))
+    for label, points in by_method.items():
+        demos, means, stds = zip(*sorted(points), strict=True)
+        ax_demos.errorbar(demos, means, yerr=stds, marker="o", capsize=3, label=label)
+    ax_demos.set(xlabel="demonstrations", ylabel="success %", title="Success vs demonstrations", ylim=(-5, 105))
+    ax_demos.legend(fontsize=6)
+    shifted = [(k, v) for k, v in sorted(summary.items())]
+    labels = [f"{LABELS.get(k[2], k[2])} {k[3]}\n{k[0]} {k[1]}d {k[4]}" for k, _ in shifted]
+    ax_shift.barh(range(len(shifted)), [v["mean"] for _, v in shifted], xerr=[v["std"] for _, v in shifted])
+    ax_shift.set_yticks(range(len(shifted)), labels, fontsize=5)
+    ax_shift.set(xlabel="success %", title="Success per setting and shift", xlim=(0, 105))
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
