@@ -56,7 +56,7 @@ def main() -> None:
             rows.append((name, shift, overall["pc_success"]))
 
     labels = {**LABELS, "fdp_base": "FDP base (prop only)", "fdp_blockwise": f"FDP blockwise ({priority})"}
-    print(f"\nAdroit {args.task}, {args.demos} demos, {args.episodes} episodes per cell (lerobot-eval seeds from 1000)")
+    print(f"\n{args.env} {args.task}, {args.demos} demos, {args.episodes} episodes per cell (lerobot-eval seeds from 1000)")
     print(f"| policy | default scene | {args.shift} |\n|---|---:|---:|")
     for name in checkpoints:
         cells = [f"{success:.0f}%" for n, _, success in rows if n == name]

@@ -180,6 +180,11 @@ class FDPConfig(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
+    @property
+    def drop_n_last_frames(self) -> int:
+        """Frames at each episode's end that lerobot-train's sampler skips (mostly padded chunks)."""
+        return self.horizon - self.n_action_steps - self.n_obs_steps + 1
+
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
             lr=self.optimizer_lr,

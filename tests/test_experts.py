@@ -29,11 +29,11 @@ def test_metaworld_expert_succeeds(task):
     env.close()
 
 
-@pytest.mark.xfail(reason="Door expert is work in progress: turns the latch to ~1.0 rad, needs > 1.1 to open", strict=False)
 def test_adroit_door_expert_succeeds():
+    """Unlatch, pull, go round the free edge and push: >= 90% over 50 seeds in the benchmark."""
     env = AdroitFDPEnv("door")
     expert = make_expert("adroit", "door")
-    assert sum(_success(env, expert, seed) for seed in range(3)) >= 2
+    assert sum(_success(env, expert, seed) for seed in range(4)) >= 3
     env.close()
 
 

@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-ADROIT_EXPERTS = ("door",)  # Adroit tasks with a scripted expert
+ADROIT_EXPERTS = ("door", "relocate")  # Adroit tasks with a scripted expert
 
 
 def make_expert(env_type: str, task: str, noise: float | None = None):
@@ -14,6 +14,10 @@ def make_expert(env_type: str, task: str, noise: float | None = None):
             from lerobot_fdp.experts.adroit_door import DoorExpert
 
             return DoorExpert() if noise is None else DoorExpert(noise=noise)
+        if task == "relocate":
+            from lerobot_fdp.experts.adroit_relocate import RelocateExpert
+
+            return RelocateExpert() if noise is None else RelocateExpert(noise=noise)
         raise ValueError(f"No scripted expert for adroit task {task!r}; available: {', '.join(ADROIT_EXPERTS)}")
     if env_type == "metaworld":
         from lerobot_fdp.experts.metaworld_experts import MetaworldExpert

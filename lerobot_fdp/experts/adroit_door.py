@@ -1,25 +1,28 @@
-"""Scripted Adroit Door expert (privileged state + arm IK).
+"""Scripted Adroit Door expert (privileged state + IK over all six arm joints, ``ARTz`` included).
 
 Geometry (gymnasium-robotics ``adroit_door.xml``): the handle is a bar along the latch body's x
-axis, ``0.15`` m in front of the latch axis (world +y, parallel to the forearm roll joint ``ARRz``);
-turning the latch by ``+theta`` swings the bar's free end down. The door unlatches for
-``theta > ~1.1`` rad and then swings about its vertical hinge towards the robot.
+axis, 0.15 m in front of the latch axis (world +y); turning the latch by ``+theta`` swings the bar's
+free end down and unlatches the door for ``theta > ~1.1``. The door swings about its vertical hinge
+towards the robot; success is hinge >= 1.35 rad.
 
-Phases: reach above a point of the bar (palm down, fingers along +y, i.e. across the bar), descend
-until the palm presses on the bar, wrap the fingers, twist (the palm pose is the grasp pose rotated
-about the latch axis by a commanded angle that leads the measured latch angle, so the palm and
-fingers push the bar round until the latch passes ``unlatch`` rad), then pull (the grasp pose is
-rotated about the hinge axis, again leading the measured hinge angle; orientation follows only
-partly, within the wrist's yaw range). Commands lead the measured state, so the controller keeps
-pushing until the mechanism actually moves (the latch has 5 N m of friction).
+Why not pull the handle all the way: at hinge 1.35 the bar is ~0.05 m past the hinge in x
+(0.35-0.45 m), beyond what the grasp site can reach (x <= ~0.38 m in any arm configuration).
+So the door is flung by the handle to ~0.7 rad (it coasts to ~0.9-1.1), the hand opens, slides
+back off the bar along its fingers, goes round the door's free edge and pushes the leaf's back
+face with the back of the hand (facing the palm to it would need ARRz past its -1 rad limit).
 
-Variety per episode: grasp point along the bar, grasp depth, phase speeds, lead angles, how far
-the latch is turned before pulling, and Gaussian action noise (the closed loop recovers from it).
+Phases: reach (above the bar, palm down) -> descend -> wrap fingers -> twist (grasp pose rotated
+about the latch axis, leading the measured latch angle) -> pull (grasp pose rotated about the
+hinge axis, leading the measured hinge angle) -> leave (open, back off, waypoints in the door's
+frame at the measured hinge angle) -> push (hand on the back face at the measured angle + a lead).
+In free space (leave, push) the arm servos get a feed-forward stiffness boost, as they lag badly.
+
+Variety per episode: grasp point on the bar, phase speeds, leads, release angle, push point, and
+Gaussian action noise (the closed loop on the measured latch/hinge angles recovers from it).
 """
 
 from __future__ import annotations
 
-import os
 import mujoco
 import numpy as np
 
@@ -29,162 +32,157 @@ from lerobot_fdp.experts.ik import SiteIK, axis_rotation
 ARM_JOINTS = ["ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0"]
 
 
-class DoorExpert:
-    def __init__(self, noise: float = 0.02):
-        self.noise = noise
+def palm_frame(normal: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """Palm body rotation (3, 3) with the palm facing ``normal`` and the fingers along ``fingers``."""
+    y = -normal / np.linalg.norm(normal)  # the palm body's +y is the back of the hand
+    z = fingers - (fingers @ y) * y
+    z /= np.linalg.norm(z)
+    return np.column_stack([np.cross(y, z), y, z])
 
+
+class DoorExpert:
+    def __init__(self, noise: float = 0.02, boost: float = 1.0, damp: float = 0.1):
+        self.noise, self.boost, self.damp = noise, boost, damp
+
+    # -- setup ------------------------------------------------------------------------------------
     def reset(self, env, rng: np.random.Generator) -> None:
-        m = env.model
+        m, d = env.model, env.data
         self.rng = rng
-        self.ik = SiteIK(m, "S_grasp", ARM_JOINTS, rot_weight=0.5)
+        self.ik = SiteIK(m, "S_grasp", ARM_JOINTS, rot_weight=0.3)
         self.to_action = JointTargetActions(m)
         self.stiffness = np.array([self.to_action.stiffness(j) for j in ARM_JOINTS])
-        self.latch_body = m.body("latch").id
-        self.latch_jnt = m.joint("latch").id
-        self.hinge_jnt = m.joint("door_hinge").id
-        self.latch_q = m.jnt_qposadr[self.latch_jnt]
-        self.hinge_q = m.jnt_qposadr[self.hinge_jnt]
-        # grasp point in the latch frame: along the bar (x), bar at y=-0.15; z: palm presses down
-        self.grasp_local = np.array([rng.uniform(0.08, 0.13), -0.15 + rng.uniform(-0.01, 0.01),
-                                     rng.uniform(-0.025, -0.012)])
-        self.speed = rng.uniform(0.8, 1.25)
-        self.twist_lead = rng.uniform(0.35, 0.55)
-        self.pull_lead = rng.uniform(0.3, 0.5)
-        self.unlatch = rng.uniform(1.3, 1.45)
-        self.orient_follow = rng.uniform(-0.5, -0.3)  # share of the hinge rotation the palm follows
-        self.max_roll = 1.9
-        self.pull_roll = rng.uniform(1.1, 1.3)
-        self.release_at = float(os.environ.get("REL", 0.85))
-        self.retreat = np.array([float(os.environ.get("RX", -0.05)), -0.12, -0.08])
-        self.pull_rate = float(os.environ.get("RATE", 0.03))
-        self.pull_lead = float(os.environ.get("LEAD", 0.5))
-        self.transit_speed = rng.uniform(0.012, 0.02)
-        self.push_at = rng.uniform(0.36, 0.44)  # along the leaf from the hinge
-        self.push_depth = rng.uniform(0.02, 0.04)
-        self.push_dz = rng.uniform(-0.05, 0.03)
-        self.phase, self.phase_t = "reach", 0
-        _, self.palm_mat = self.ik.site_pose(env.data.qpos)  # palm down, fingers along +y
-        self.twist_cmd = 0.0
-        self.pull_cmd = 0.0
+        self.latch_q = m.jnt_qposadr[m.joint("latch").id]
+        self.hinge_q = m.jnt_qposadr[m.joint("door_hinge").id]
+        self._door_geometry(m, d)
+        palm = m.body("palm").id
+        s = self.ik.scratch
+        self.site_in_palm = s.xmat[palm].reshape(3, 3).T @ s.site_xmat[self.ik.site].reshape(3, 3)
+        u = rng.uniform
+        self.grasp_local = np.array([u(0.08, 0.13), -0.15 + u(-0.008, 0.008), u(-0.024, -0.014)])
+        self.speed = u(0.85, 1.2)
+        self.twist_lead, self.unlatch = u(0.45, 0.6), u(1.25, 1.4)
+        self.pull_rate, self.pull_lead, self.release_at = u(0.03, 0.04), u(0.5, 0.6), u(0.6, 0.75)
+        self.push_u, self.push_z, self.push_lead = u(0.3, 0.4), u(-0.14, -0.09), u(0.2, 0.3)
+        self.twist_cmd = self.pull_cmd = 0.0
+        self.cmd = d.site_xpos[self.ik.site].copy()  # the moving position target ("carrot")
+        self.phase, self.phase_t, self.waypoint = "reach", 0, 0
 
-    # -- geometry ---------------------------------------------------------------------------------
-    def _grasp_pose(self, d, twist: float, pull: float) -> tuple[np.ndarray, np.ndarray]:
-        """World pose of the grasp target with the latch at ``twist`` and the door at ``pull``."""
-        m = self.ik.model
+    def _door_geometry(self, m, d) -> None:
+        """Latch / hinge frames with the door closed (they are fixed for the episode)."""
         s = self.ik.scratch
         s.qpos[:] = d.qpos
-        s.qpos[self.latch_q] = 0.0
-        s.qpos[self.hinge_q] = 0.0
+        s.qpos[self.latch_q] = s.qpos[self.hinge_q] = 0.0
         mujoco.mj_kinematics(m, s)
-        lpos, lmat = s.xpos[self.latch_body].copy(), s.xmat[self.latch_body].reshape(3, 3).copy()
-        hinge_pos = s.xanchor[self.hinge_jnt].copy()
-        hinge_axis = s.xaxis[self.hinge_jnt].copy()
-        latch_axis = s.xaxis[self.latch_jnt].copy()
-        rl = axis_rotation(latch_axis, twist)
-        pos = lpos + rl @ (lmat @ self.grasp_local)
-        mat = axis_rotation(latch_axis, min(twist, self.max_roll)) @ self.palm_mat
-        rh = axis_rotation(hinge_axis, pull)
-        pos = hinge_pos + rh @ (pos - hinge_pos)
-        mat = axis_rotation(hinge_axis, self.orient_follow * pull) @ mat
-        return pos, mat
+        latch, hinge = m.joint("latch").id, m.joint("door_hinge").id
+        b = m.body("latch").id
+        self.latch_pos, self.latch_mat = s.xpos[b].copy(), s.xmat[b].reshape(3, 3).copy()
+        self.latch_axis, self.hinge_axis = s.xaxis[latch].copy(), s.xaxis[hinge].copy()
+        self.hinge_pos = s.xanchor[hinge].copy()
+        s.qpos[:] = d.qpos
+        mujoco.mj_kinematics(m, s)
+        self.palm_mat0 = s.xmat[m.body("palm").id].reshape(3, 3).copy()  # palm down, fingers +y
 
-    def _leaf_frame(self, d, hinge: float):
-        """Hinge point, leaf direction ``u`` (hinge -> free edge) and front normal ``n`` at ``hinge``."""
-        h = d.xanchor[self.hinge_jnt].copy()
-        u = np.array([-np.cos(hinge), -np.sin(hinge), 0.0])
-        n = np.array([np.sin(hinge), -np.cos(hinge), 0.0])
-        h[2] = d.xpos[self.latch_body][2]
-        return h, u, n
+    # -- geometry ---------------------------------------------------------------------------------
+    def _door_point(self, u: float, n: float, dz: float, angle: float) -> np.ndarray:
+        """World point ``u`` along the leaf from the hinge, ``n`` in front of it, ``dz`` above the latch."""
+        closed = np.array([-u, -n, 0.0])
+        p = self.hinge_pos + axis_rotation(self.hinge_axis, angle) @ closed
+        p[2] = self.latch_pos[2] + dz
+        return p
 
-    def _push_mat(self, hinge: float) -> np.ndarray:
-        """Palm rolled a quarter turn (back of the hand facing the leaf's back face), yawed with it."""
-        roll = axis_rotation(np.array([0.0, 1.0, 0.0]), np.pi / 2)
-        return axis_rotation(np.array([0.0, 0.0, 1.0]), hinge - np.pi / 2) @ roll @ self.palm_mat
+    def _push_mat(self, angle: float) -> np.ndarray:
+        """Back of the hand flat on the leaf's back face, fingers towards the hinge.
 
-    def _leaf_coords(self, d, hinge: float, pos: np.ndarray) -> np.ndarray:
-        h, u, n = self._leaf_frame(d, hinge)
-        rel = pos - h
-        return np.array([rel @ u, rel @ n, rel[2]])
+        (Facing the palm to the leaf would need the forearm rolled past its -1 rad limit.)"""
+        r = axis_rotation(self.hinge_axis, angle)
+        return palm_frame(r @ np.array([0.0, 1.0, 0.0]), r @ np.array([1.0, 0.0, 0.0]))
 
-    def _from_leaf(self, d, hinge: float, s: float, o: float, z: float) -> np.ndarray:
-        h, u, n = self._leaf_frame(d, hinge)
-        return h + s * u + o * n + np.array([0.0, 0.0, z])
+    def _grasp_pose(self, twist: float, pull: float) -> tuple[np.ndarray, np.ndarray]:
+        """Grasp target with the latch turned by ``twist`` and the door opened by ``pull``."""
+        rl, rh = axis_rotation(self.latch_axis, twist), axis_rotation(self.hinge_axis, pull)
+        pos = self.latch_pos + rl @ (self.latch_mat @ self.grasp_local)
+        pos = self.hinge_pos + rh @ (pos - self.hinge_pos)
+        return pos, rh @ rl @ self.palm_mat0
 
-    def _push_target(self, d, palm, hinge):
-        """Slide off the handle, go round the door's free edge, push its back face (back of the hand)."""
-        if self.phase == "around":
-            if self.waypoints is None:
-                s0, o0, z0 = self._leaf_coords(d, hinge, palm)
-                self.grasp_mat = d.site_xmat[self.ik.site].reshape(3, 3).copy()
-                self.waypoints = [(s0, o0 + 0.05, z0 - 0.13), (0.7, 0.14, z0 - 0.1), (0.7, -0.14, self.push_dz),
-                                  (self.push_at, -0.15, self.push_dz)]
-                self.push_cmd = hinge
-                self.wp_i = 0
-            goal = self._from_leaf(d, hinge, *self.waypoints[self.wp_i])
-            step = goal - palm
-            dist = np.linalg.norm(step)
-            target = palm + step * min(1.0, 2 * self.transit_speed / max(dist, 1e-6))
-            mat = self.grasp_mat if self.wp_i == 0 else self._push_mat(hinge)
-            if dist < 0.035 or self.phase_t > 50:
-                self.wp_i += 1
-                self.phase_t = 0
-                if self.wp_i == len(self.waypoints):
-                    self._next_phase("push")
-            return target, mat, 0.0
-        self.push_cmd = min(max(self.push_cmd, hinge) + 0.02 * self.speed, hinge + self.pull_lead, 1.65)
-        target = self._from_leaf(d, self.push_cmd, self.push_at, -(0.05 + 0.06 - self.push_depth), self.push_dz)
-        return target, self._push_mat(self.push_cmd), 0.0
-
-    def _next_phase(self, name: str) -> None:
+    def _next(self, name: str) -> None:
         self.phase, self.phase_t = name, 0
 
+    def _dur(self, n: float) -> int:
+        return max(1, int(n / self.speed))
+
+    # -- phases: each returns (position goal, palm rotation, finger closure) -----------------------
+    def _reach(self, latch, hinge, palm):
+        pos, mat = self._grasp_pose(0.0, 0.0)
+        pos = pos + np.array([0.0, 0.0, 0.07])
+        if np.linalg.norm(palm - pos) < 0.03 or self.phase_t > self._dur(60):
+            self._next("descend")
+        return pos, mat, 0.0
+
+    def _descend(self, latch, hinge, palm):
+        pos, mat = self._grasp_pose(0.0, 0.0)
+        if np.linalg.norm(palm - pos) < 0.015 or self.phase_t > self._dur(30):
+            self._next("wrap")
+        return pos, mat, 0.0
+
+    def _wrap(self, latch, hinge, palm):
+        pos, mat = self._grasp_pose(0.0, 0.0)
+        if self.phase_t > self._dur(18):
+            self.twist_cmd = latch
+            self._next("twist")
+        return pos, mat, smoothstep(self.phase_t / self._dur(15))
+
+    def _twist(self, latch, hinge, palm):
+        self.twist_cmd = min(self.twist_cmd + 0.04 * self.speed, latch + self.twist_lead, 1.75)
+        if latch > self.unlatch or self.phase_t > self._dur(120):
+            self.pull_cmd = hinge
+            self._next("pull")
+        pos, mat = self._grasp_pose(self.twist_cmd, 0.0)
+        return pos, mat, 1.0
+
+    def _pull(self, latch, hinge, palm):
+        self.pull_cmd = min(self.pull_cmd + self.pull_rate * self.speed, hinge + self.pull_lead, 1.2)
+        if hinge > self.release_at or self.phase_t > self._dur(110):
+            self._next("leave")
+        pos, mat = self._grasp_pose(self.twist_cmd, self.pull_cmd)
+        return pos, mat, 1.0
+
+    def _leave(self, latch, hinge, palm):
+        """Open the hand, slide it back off the bar along the forearm, go round the free edge."""
+        grasp_pos, grasp_mat = self._grasp_pose(self.twist_cmd, hinge)
+        if self.waypoint == 0:  # open the fingers in place
+            if self.phase_t > 6:
+                self.waypoint, self.phase_t = 1, 0
+            return grasp_pos, grasp_mat, 0.0
+        if self.waypoint == 1:  # the bar lies beside the open palm: back off along the fingers
+            pos, mat = grasp_pos - 0.15 * (grasp_mat @ np.array([0.0, 0.0, 1.0])), grasp_mat
+        else:
+            u, n = [(0.82, 0.26), (0.82, -0.22), (self.push_u, -0.22)][self.waypoint - 2]
+            pos, mat = self._door_point(u, n, self.push_z, hinge), self._push_mat(hinge)
+        if np.linalg.norm(palm - pos) < 0.06 or self.phase_t > self._dur(32):
+            self.waypoint, self.phase_t = self.waypoint + 1, 0
+            if self.waypoint == 5:
+                self._next("push")
+        return pos, mat, 0.0
+
+    def _push(self, latch, hinge, palm):
+        angle = min(hinge + self.push_lead, 1.57)
+        return self._door_point(self.push_u, -0.09, self.push_z, angle), self._push_mat(angle), 0.0
+
+    # -- control ----------------------------------------------------------------------------------
     def act(self, env) -> np.ndarray:
         d = env.data
         latch, hinge = float(d.qpos[self.latch_q]), float(d.qpos[self.hinge_q])
-        palm = d.site_xpos[env.inner.grasp_site_id]
-        dur = lambda n: max(1, int(n / self.speed))  # noqa: E731
-        closure = 0.0
-        if self.phase == "reach":
-            target_pos, target_mat = self._grasp_pose(d, 0.0, 0.0)
-            target_pos = target_pos + np.array([0.0, 0.0, 0.07])
-            if np.linalg.norm(palm - target_pos) < 0.02 or self.phase_t > dur(90):
-                self._next_phase("descend")
-        elif self.phase == "descend":
-            target_pos, target_mat = self._grasp_pose(d, 0.0, 0.0)
-            if np.linalg.norm(palm - target_pos) < 0.015 or self.phase_t > dur(40):
-                self._next_phase("wrap")
-        elif self.phase == "wrap":
-            target_pos, target_mat = self._grasp_pose(d, 0.0, 0.0)
-            closure = smoothstep(self.phase_t / dur(20))
-            if self.phase_t > dur(25):
-                self.twist_cmd = latch
-                self._next_phase("twist")
-        else:
-            closure = 1.0
-            if self.phase == "twist":
-                self.twist_cmd = min(self.twist_cmd + 0.03 * self.speed, latch + self.twist_lead, 1.9)
-                if latch > self.unlatch or self.phase_t > dur(150):
-                    self.pull_cmd = hinge
-                    self.max_roll = self.pull_roll
-                    self.ik.rot_weight = 0.2
-                    self._next_phase("pull")
-            elif self.phase == "pull":
-                self.pull_cmd = min(self.pull_cmd + self.pull_rate, hinge + self.pull_lead, 1.65)
-                if hinge > self.release_at or self.phase_t > dur(150):
-                    self._next_phase("release")
-                    self.release_pos = palm.copy()
-                    self.release_mat = d.site_xmat[self.ik.site].reshape(3, 3).copy()
-            if self.phase == "release":
-                closure = 0.0
-                s = smoothstep(self.phase_t / 30)
-                _, _, n = self._leaf_frame(d, hinge)
-                target_pos = self.release_pos + s * np.array([0.0, 0.0, -0.15]) + smoothstep(self.phase_t / 60 - 0.5) * 0.1 * n
-                target_mat = self.release_mat
-            else:
-                target_pos, target_mat = self._grasp_pose(d, self.twist_cmd, self.pull_cmd)
-        q_arm = self.ik.solve(d.qpos, target_pos, target_mat)
+        palm = d.site_xpos[self.ik.site]
+        goal, palm_mat, closure = getattr(self, "_" + self.phase)(latch, hinge, palm)
+        step = goal - self.cmd  # move the target at a bounded speed
+        max_step = 0.012 * self.speed
+        self.cmd = self.cmd + step * min(1.0, max_step / (np.linalg.norm(step) + 1e-9))
+        q_arm = self.ik.solve(d.qpos, self.cmd, palm_mat @ self.site_in_palm)
         sag = self.ik.gravity_torque(d.qpos, q_arm) / self.stiffness  # feed-forward gravity comp.
-        targets = dict(zip(ARM_JOINTS, q_arm + sag, strict=True))
+        q_now, qd_now = d.qpos[self.ik.qadr], d.qvel[self.ik.dadr]
+        boost = self.boost * (q_arm - q_now) - self.damp * qd_now  # stiffer servo in free space
+        boost *= self.phase in ("leave", "push")
+        targets = dict(zip(ARM_JOINTS, q_arm + sag + boost, strict=True))
         targets.update(hand_posture(closure))
         self.phase_t += 1
         action = self.to_action(targets)
@@ -193,5 +191,6 @@ class DoorExpert:
         return action
 
     def debug(self, env) -> str:
-        d = env.data
-        return f"latch={d.qpos[self.latch_q]:.2f} hinge={d.qpos[self.hinge_q]:.2f} tw={self.twist_cmd:.2f} pl={self.pull_cmd:.2f} wp={getattr(self, "wp_i", -1)}"
+        """One line of mechanism state, for tuning scripts."""
+        q = env.data.qpos
+        return f"phase={self.phase} latch={q[self.latch_q]:.2f} hinge={q[self.hinge_q]:.2f}"
