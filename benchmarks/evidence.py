@@ -46,7 +46,14 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=0)
     args = parser.parse_args()
 
-    budget = Budget(args.steps, args.batch_size, args.dim, args.layers, args.heads, args.episodes)
+    budget = Budget(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        dim_model=args.dim,
+        n_layers=args.layers,
+        n_heads=args.heads,
+        eval_episodes=args.episodes,
+    )
     runner = Runner(args.root, budget)
     task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length)
     results_file = args.root / "results.json"

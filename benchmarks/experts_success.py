@@ -1,6 +1,7 @@
 """Success rate of a scripted expert over seeded episodes (no rendering, recorder's seeding).
 
     python benchmarks/experts_success.py --env adroit --task door --episodes 50 [--seed 0] [-v]
+    python benchmarks/experts_success.py --env metaworld --task all --episodes 20   # all 50 v3 tasks
 """
 
 from __future__ import annotations
@@ -26,14 +27,26 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-v", "--verbose", action="store_true", help="one line per episode")
     args = p.parse_args()
+    if args.task == "all":
+        from lerobot_fdp.envs.specs import METAWORLD_TASKS
+        from lerobot_fdp.experts import ADROIT_EXPERTS
+
+        rates = [success_rate(args, task) for task in (ADROIT_EXPERTS if args.env == "adroit" else METAWORLD_TASKS)]
+        print(f"{args.env}: mean success {sum(rates) / len(rates):.1%} over {len(rates)} tasks, "
+              f"lowest {min(rates):.0%}")
+    else:
+        success_rate(args, args.task)
+
+
+def success_rate(args: argparse.Namespace, task: str) -> float:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if args.env == "adroit":
             from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
         else:
             from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
-        env = Env(task=args.task, max_episode_steps=SUITES[args.env][3])
-    expert = make_expert(args.env, args.task)
+        env = Env(task=task, max_episode_steps=SUITES[args.env][3])
+    expert = make_expert(args.env, task)
     n_ok, t0 = 0, time.time()
     for seed in range(args.seed, args.seed + args.episodes):
         env.reset(seed=seed)
@@ -47,9 +60,10 @@ def main() -> None:
             extra = expert.debug(env) if hasattr(expert, "debug") else ""
             print(f"seed {seed}: success={info['is_success']} {extra}", flush=True)
     dt = time.time() - t0
-    print(f"{args.env}/{args.task}: success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "
-          f"({dt / args.episodes:.2f} s/episode)")
+    print(f"{args.env}/{task}: success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "
+          f"({dt / args.episodes:.2f} s/episode)", flush=True)
     env.close()
+    return n_ok / args.episodes
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ expert, train FDP (``prop>vision``: a proprioception base, then a block-wise vis
 the DP-DiT baseline with ``lerobot-train``, evaluate the FDP base, FDP and DP-DiT with
 ``lerobot-eval`` on the default scene and under a visual shift, and print a success table.
 
-    ./demo.sh                      # defaults below, about 25 minutes on 2 cores
+    ./demo.sh                      # the defaults below (runtime: see the README)
     ./demo.sh --demos 10 --steps 300 --episodes 4   # a quick look
 """
 
@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
-from lerobot_fdp.experiments import LABELS, Budget, Runner, Task
+# The demo's heaviest step (DP-DiT's ResNet) is compute-bound: use every core for it.
+os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
+
+from lerobot_fdp.experiments import LABELS, Budget, Runner, Task  # noqa: E402
 
 
 def main() -> None:
@@ -24,14 +28,14 @@ def main() -> None:
     parser.add_argument("--task", default="door")
     parser.add_argument("--camera", default="top")
     parser.add_argument("--demos", type=int, default=25)
-    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--shift", default="occlusion", choices=("color", "distractor", "occlusion"))
     args = parser.parse_args()
 
     started = time.time()
     budget = Budget(steps=args.steps, batch_size=32, dim_model=128, n_layers=4, n_heads=4,
-                    eval_episodes=args.episodes, eval_batch=min(args.episodes, 5))
+                    eval_episodes=args.episodes, eval_batch=min(args.episodes, 5), num_workers=0)
     runner = Runner(args.root, budget)
     priority = "prop>vision"
     task = Task(args.env, args.task, cameras=args.camera, image_size=64, priorities=(priority,))

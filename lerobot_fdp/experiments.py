@@ -19,7 +19,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+ENV = {
+    **os.environ,
+    "HF_HUB_OFFLINE": "1",
+    "WANDB_MODE": "disabled",
+    "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+    # One intra-op thread: the data-loading workers take the other cores, and spinning OpenMP
+    # threads competing with them slow small models several-fold.
+    "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+}
 
 # Methods: how each one is trained. FDP variants and PoCo share one base run per priority.
 METHODS = ("dp_dit", "diffusion", "poco", "cfg", "fdp_output", "fdp_blockwise")
@@ -45,9 +53,11 @@ class Budget:
     dim_model: int = 128
     n_layers: int = 4
     n_heads: int = 4
+    unet_down_dims: tuple[int, ...] = (64, 128, 256)  # LeRobot's UNet at a comparable size
     eval_episodes: int = 50
-    eval_batch: int = 10
+    eval_batch: int = 25
     validation_every: int = 0  # base runs: validate and checkpoint every N steps (0: steps // 4)
+    num_workers: int = 2  # data loading dominates small models' steps on CPU
 
     def fdp_flags(self) -> list[str]:
         return [
@@ -85,7 +95,7 @@ class Runner:
             return out
         command = [
             str(BIN / "lerobot-fdp-record"),
-            *("--env", task.env, "--task", task.name, "--episodes", str(episodes)),
+            *("--env", task.env, "--task", task.name, "--successes", str(episodes)),
             *("--image-size", str(task.image_size), "--seed", str(100_000 * (seed + 1))),
             *("--shift", shift, "--output", str(out), "--repo-id", f"local/{task.name}"),
         ]
@@ -109,7 +119,7 @@ class Runner:
             f"--batch_size={self.budget.batch_size}",
             f"--save_freq={every if validated else self.budget.steps}",
             "--log_freq=100",
-            "--num_workers=0",
+            f"--num_workers={self.budget.num_workers}",
             "--wandb.enable=false",
             "--policy.push_to_hub=false",
             "--policy.device=cpu",
@@ -135,6 +145,7 @@ class Runner:
             f"--env.task={task.name}",
             f"--env.image_size={task.image_size}",
             f"--env.shift={shift}",
+            "--env.render_size=48",  # lerobot-eval renders videos of 10 episodes every step: keep them small
             f"--eval.n_episodes={self.budget.eval_episodes}",
             f"--eval.batch_size={self.budget.eval_batch}",
             "--eval.use_async_envs=false",
@@ -210,6 +221,7 @@ class Runner:
             "--policy.n_action_steps=8",
             "--policy.noise_scheduler_type=DDIM",
             "--policy.num_inference_steps=8",
+            f"--policy.down_dims=[{','.join(map(str, self.budget.unet_down_dims))}]",
         ]
 
     # --- plumbing ---------------------------------------------------------------------------

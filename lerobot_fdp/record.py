@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -50,6 +51,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--env", default="adroit", help="adroit | metaworld")
     p.add_argument("--task", default="door", help="adroit: door|hammer|pen|relocate; metaworld: e.g. push-v3")
     p.add_argument("--episodes", type=int, default=50, help="episodes to roll out (successful ones are kept)")
+    p.add_argument(
+        "--successes", type=int, default=0,
+        help="instead: roll out until this many successful episodes are kept (at most 3x as many rollouts)",
+    )
     p.add_argument("--cameras", default="", help="comma-separated camera names (default: none)")
     p.add_argument("--image-size", type=int, default=96)
     p.add_argument("--output", required=True, help="dataset folder to create (must not exist)")
@@ -73,6 +78,8 @@ def validate(args: argparse.Namespace) -> list[str]:
     check_choice("shift", args.shift, SHIFTS)
     if args.shift_severity < 0:
         raise ValueError(f"--shift-severity must be >= 0, got {args.shift_severity}")
+    if args.successes < 0:
+        raise ValueError(f"--successes must be >= 0, got {args.successes}")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.image_size < 1:
@@ -149,22 +156,29 @@ def record(args: argparse.Namespace) -> dict:
         args.repo_id or f"local/{args.task}", fps, dataset_features(env, cams, args.image_size),
         root=args.output, robot_type=SUITES[args.env][4], use_videos=False,
     )
-    n_success = 0
-    bar = tqdm(range(args.seed, args.seed + args.episodes), desc=f"{args.env}/{args.task}", unit="ep")
+    n_success = n_rollouts = 0
+    attempts = 3 * args.successes if args.successes else args.episodes
+    bar = tqdm(range(args.seed, args.seed + attempts), desc=f"{args.env}/{args.task}", unit="ep")
     try:
         for seed in bar:
             frames, success = rollout(env, expert, seed, cams)
+            n_rollouts += 1
             if success:
                 n_success += 1
                 for frame in frames:
                     dataset.add_frame({**frame, "task": env.task_description})
                 dataset.save_episode()
-            bar.set_postfix(success=f"{n_success}/{seed - args.seed + 1}")
+            bar.set_postfix(success=f"{n_success}/{n_rollouts}")
+            if args.successes and n_success == args.successes:
+                break
     finally:
         dataset.finalize()
         env.close()
-    rate = n_success / args.episodes
-    print(f"Expert success rate: {rate:.1%} ({n_success}/{args.episodes}); "
+    if n_success == 0:
+        shutil.rmtree(args.output, ignore_errors=True)
+        raise ValueError(f"the {args.env}/{args.task} expert succeeded in none of {n_rollouts} episodes; wrote nothing")
+    rate = n_success / n_rollouts
+    print(f"Expert success rate: {rate:.1%} ({n_success}/{n_rollouts}); "
           f"wrote {n_success} episodes to {args.output}")
     return {"success_rate": rate, "episodes_written": n_success, "output": args.output}
 
