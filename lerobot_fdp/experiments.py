@@ -104,6 +104,13 @@ class Runner:
         if task.episode_length:
             command += ["--max-steps", str(task.episode_length)]
         self._run(command, out.parent / f"{out.name}.record.log", out)
+        written = json.loads((out / "meta" / "info.json").read_text())["total_episodes"]
+        if written < episodes:
+            raise RuntimeError(
+                f"The {task.name} expert produced {written} of the {episodes} demonstrations asked for "
+                f"in {3 * episodes} rollouts (see {out.parent / f'{out.name}.record.log'}); delete {out} and "
+                "use a longer episode length or another seed."
+            )
         return out
 
     def train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False) -> Path:
