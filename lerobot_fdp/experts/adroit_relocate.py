@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_fdp.experts.base import JointTargetActions, hand_posture, smoothstep
+from lerobot_fdp.experts.base import JointTargetActions, hand_posture, smoothstep, with_action_noise
 from lerobot_fdp.experts.ik import SiteIK
 
 ARM_JOINTS = ["ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0"]
@@ -121,10 +121,7 @@ class RelocateExpert:
         targets = dict(zip(ARM_JOINTS, q_arm + sag, strict=True))
         targets.update(hand_posture(closure))
         self.phase_t += 1
-        action = self.to_action(targets)
-        if self.noise > 0:
-            action = np.clip(action + self.rng.normal(0, self.noise, action.shape), -1, 1).astype(np.float32)
-        return action
+        return with_action_noise(self.to_action(targets), self.rng, self.noise)
 
     def debug(self, env) -> str:
         d = env.data

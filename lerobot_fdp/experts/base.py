@@ -54,3 +54,10 @@ def hand_posture(closure: float, thumb: float | None = None) -> dict[str, float]
 def smoothstep(x: float) -> float:
     x = min(1.0, max(0.0, x))
     return x * x * (3 - 2 * x)
+
+
+def with_action_noise(action: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
+    """Gaussian exploration noise on a [-1, 1] action (A,), clipped back into range; none if std == 0."""
+    if std <= 0:
+        return action
+    return np.clip(action + rng.normal(0, std, action.shape), -1, 1).astype(np.float32)
