@@ -166,6 +166,13 @@ class FDPConfig(PreTrainedConfig):
         priority = self.resolved_priority
         return priority.all_keys if self.phase == "cfg" else priority.prioritized
 
+    @property
+    def used_keys(self) -> tuple[str, ...]:
+        """Input keys the policy reads (and a checkpoint of it holds weights and statistics for):
+        the prioritised group for a base, every group otherwise."""
+        priority = self.resolved_priority
+        return priority.prioritized if self.phase == "base" else priority.all_keys
+
     # --- LeRobot contract -------------------------------------------------------------------
 
     @property

@@ -45,7 +45,8 @@ class FDPPolicy(PreTrainedPolicy):
         priority = config.resolved_priority
         features = config.input_features
         action_dim = config.action_feature.shape[0]
-        self.input_keys = priority.prioritized if config.phase == "base" else priority.all_keys
+        self.input_keys = config.used_keys
+        self.deprioritized_keys = priority.deprioritized  # parsed once, not per step
         self.base = ConditionalDiT(
             {key: features[key] for key in config.base_keys},
             action_dim,
@@ -106,10 +107,9 @@ class FDPPolicy(PreTrainedPolicy):
         source = load_fdp_config(base_path)
         if source.phase == "cfg":
             raise ValueError(f"base_path '{base_path}' is a cfg-phase checkpoint; train a base phase first.")
-        keys = config.base_keys if source.phase == "base" else config.resolved_priority.all_keys
-        theirs_keys = source.base_keys if source.phase == "base" else source.resolved_priority.all_keys
+        keys = config.base_keys if source.phase == "base" else config.used_keys
         ours = {key: list(config.input_features[key].shape) for key in keys}
-        theirs = {key: list(source.input_features[key].shape) for key in theirs_keys}
+        theirs = {key: list(source.input_features[key].shape) for key in source.used_keys}
         ours[ACTION] = list(config.action_feature.shape)
         theirs[ACTION] = list(source.action_feature.shape)
         if ours != theirs:
@@ -226,7 +226,7 @@ class FDPPolicy(PreTrainedPolicy):
             batch = base_cond.shape[0]
             drop_all = {
                 key: torch.ones(batch, dtype=torch.bool, device=base_cond.device)
-                for key in self.config.resolved_priority.deprioritized
+                for key in self.deprioritized_keys
             }
             return base_cond, self.base.encode(observations, drop_all)
         residual_context = None if self.residual is None else self.residual.encode(observations)
@@ -255,7 +255,7 @@ class FDPPolicy(PreTrainedPolicy):
             batch = x.shape[0]
             drop = {
                 key: torch.rand(batch, device=x.device) < config.cfg_drop_prob
-                for key in config.resolved_priority.deprioritized
+                for key in self.deprioritized_keys
             }
             return self.base(x, timesteps, self.base.encode(observations, drop))
         if config.phase == "residual" and config.composition == "poco":

@@ -33,8 +33,7 @@ def pinned_base_stats(config: FDPConfig, dataset_stats):
         return dataset_stats
     base_config = load_fdp_config(source)
     base_stats = load_normalizer_stats(source)
-    keys = base_config.base_keys if base_config.phase == "base" else base_config.resolved_priority.all_keys
     stats = dict(dataset_stats)
-    for key in (ACTION, *keys):
+    for key in (ACTION, *base_config.used_keys):
         stats[key] = base_stats[key]
     return stats
