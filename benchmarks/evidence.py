@@ -82,7 +82,7 @@ def main() -> None:
     for demos in args.demos:
         for seed in args.seeds:
             data = runner.record(task, demos, seed)
-            run_dir = args.root / task.name / f"{demos}demos" / f"seed{seed}"
+            run_dir = args.root / task.folder / f"{demos}demos" / f"seed{seed}"
             for method in args.methods:
                 priorities = [""] if method in PRIORITY_FREE else args.priorities
                 for priority in priorities:

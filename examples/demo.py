@@ -42,7 +42,7 @@ def main() -> None:
 
     print(f"[1/3] recording {args.demos} {args.task} demonstrations with the scripted expert", flush=True)
     data = runner.record(task, args.demos, seed=0)
-    run_dir = args.root / args.task / f"{args.demos}demos" / "seed0"
+    run_dir = args.root / task.folder / f"{args.demos}demos" / "seed0"
 
     print(f"[2/3] training DP-DiT and FDP ({priority}), {args.steps} steps each network", flush=True)
     checkpoints = {

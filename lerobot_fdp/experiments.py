@@ -77,6 +77,12 @@ class Task:
     episode_length: int = 0  # 0: the suite's default
 
     @property
+    def folder(self) -> str:
+        """Run folder name: what the recorded data depends on (task, cameras, image size, length)."""
+        cameras = f"-{self.cameras.replace(',', '+')}{self.image_size}" if self.cameras else "-lowdim"
+        return f"{self.name}{cameras}" + (f"-len{self.episode_length}" if self.episode_length else "")
+
+    @property
     def env_type(self) -> str:
         return "adroit" if self.env == "adroit" else "fdp_metaworld"
 
@@ -90,7 +96,7 @@ class Runner:
     # --- steps ------------------------------------------------------------------------------
 
     def record(self, task: Task, episodes: int, seed: int, shift: str = "none") -> Path:
-        out = self.root / task.name / "data" / f"{episodes}demos-seed{seed}-{shift}"
+        out = self.root / task.folder / "data" / f"{episodes}demos-seed{seed}-{shift}"
         if (out / "meta" / "info.json").exists():
             return out
         command = [
@@ -113,18 +119,21 @@ class Runner:
             )
         return out
 
-    def train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False) -> Path:
+    def train(
+        self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False, steps: int | None = None
+    ) -> Path:
         checkpoint = run / "checkpoints" / "last" / "pretrained_model"
         if (checkpoint / "model.safetensors").exists():
             return checkpoint
-        every = self.budget.validation_every or max(self.budget.steps // 4, 1)
+        steps = steps or self.budget.steps
+        every = self.budget.validation_every or max(steps // 4, 1)
         command = [
             str(BIN / "lerobot-train"),
             f"--dataset.repo_id=local/{task.name}",
             f"--dataset.root={data}",
-            f"--steps={self.budget.steps}",
+            f"--steps={steps}",
             f"--batch_size={self.budget.batch_size}",
-            f"--save_freq={every if validated else self.budget.steps}",
+            f"--save_freq={every if validated else steps}",
             "--log_freq=100",
             f"--num_workers={self.budget.num_workers}",
             "--wandb.enable=false",
@@ -211,11 +220,7 @@ class Runner:
             ]
         else:
             flags = [f"--policy.path={checkpoint}"]
-        saved, self.budget.steps = self.budget.steps, steps
-        try:
-            return self.train(task, data, run, flags)
-        finally:
-            self.budget.steps = saved
+        return self.train(task, data, run, flags, steps=steps)
 
     def diffusion_flags(self) -> list[str]:
         """LeRobot's UNet diffusion policy at FDP's horizons and sampler, with untrained encoders."""
