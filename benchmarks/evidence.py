@@ -13,15 +13,31 @@ Vision task (state + camera only), robustness to shifts and few-shot adaptation 
 
 Finished steps are skipped, so rerunning the same command resumes. Results accumulate in
 ``<root>/results.json``; ``results.md`` and ``results.png`` are rewritten after every evaluation.
+``--jobs 2`` runs two trainings or evaluations at once, each process on one core with in-process data
+loading: on 2 cores that trains ~1.5x faster than one run with two loader workers.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from lerobot_fdp.experiments import METHODS, PRIORITY_FREE, Budget, Runner, Task, markdown_table, plot, summarise
+from lerobot_fdp.experiments import (
+    METHODS,
+    PRIORITY_FREE,
+    Budget,
+    Runner,
+    Task,
+    markdown_table,
+    plot,
+    summarise,
+)
+
+# What one results root is trained with: rows of another budget may not be mixed into it.
+BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps")
 
 
 def main() -> None:
@@ -44,6 +60,9 @@ def main() -> None:
     parser.add_argument("--heads", type=int, default=Budget.n_heads)
     parser.add_argument("--episodes", type=int, default=Budget.eval_episodes)
     parser.add_argument("--episode-length", type=int, default=0)
+    parser.add_argument("--lr", type=float, default=Budget.lr)
+    parser.add_argument("--warmup", type=int, default=Budget.warmup_steps)
+    parser.add_argument("--jobs", type=int, default=1, help="trainings/evaluations run at once (one core each)")
     args = parser.parse_args()
 
     budget = Budget(
@@ -53,12 +72,23 @@ def main() -> None:
         n_layers=args.layers,
         n_heads=args.heads,
         eval_episodes=args.episodes,
+        lr=args.lr,
+        warmup_steps=args.warmup,
+        num_workers=Budget.num_workers if args.jobs == 1 else 0,
     )
     runner = Runner(args.root, budget)
     task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length)
     results_file = args.root / "results.json"
     results = json.loads(results_file.read_text()) if results_file.exists() else []
     done = {(r["task"], r["demos"], r["seed"], r["method"], r["priority"], r["shift"]) for r in results}
+    setting = {name: getattr(budget, name) for name in BUDGET_FIELDS}
+    for row in results:
+        held = {name: row.get(name) for name in BUDGET_FIELDS}
+        if held != setting:
+            parser.error(f"{results_file} holds results trained with {held}; this run asks for {setting}. "
+                         "One root holds one budget: pass another --root.")
+
+    lock = threading.Lock()
 
     def record_result(demos, seed, method, priority, shift, checkpoint, run_dir):
         key = (task.name, demos, seed, method, priority, shift)
@@ -68,33 +98,48 @@ def main() -> None:
         overall = runner.evaluate(task, checkpoint, out, shift)
         train_s = json.loads((checkpoint.parent.parent.parent / "wall_time.json").read_text())["train_s"]
         eval_s = json.loads((out / "wall_time.json").read_text())["eval_s"]
-        results.append(
-            dict(zip(("task", "demos", "seed", "method", "priority", "shift"), key, strict=True))
-            | {"success": overall["pc_success"], "episodes": overall["n_episodes"], "train_s": train_s, "eval_s": eval_s}
-        )
-        done.add(key)
-        results_file.write_text(json.dumps(results, indent=1))
-        summary = summarise(results)
-        (args.root / "results.md").write_text(markdown_table(summary) + "\n")
-        plot(summary, args.root / "results.png")
+        row = dict(zip(("task", "demos", "seed", "method", "priority", "shift"), key, strict=True))
+        row |= {"success": overall["pc_success"], "episodes": overall["n_episodes"], "train_s": train_s, "eval_s": eval_s}
+        row |= setting
+        with lock:
+            results.append(row)
+            done.add(key)
+            results_file.write_text(json.dumps(results, indent=1))
+            summary = summarise(results)
+            (args.root / "results.md").write_text(markdown_table(summary) + "\n")
+            plot(summary, args.root / "results.png")
         print(f"{key}: {overall['pc_success']:.1f}% success", flush=True)
 
-    for demos in args.demos:
-        for seed in args.seeds:
-            data = runner.record(task, demos, seed)
-            run_dir = args.root / task.folder / f"{demos}demos" / f"seed{seed}"
-            for method in args.methods:
-                priorities = [""] if method in PRIORITY_FREE else args.priorities
-                for priority in priorities:
-                    checkpoint = runner.train_method(task, data, run_dir, method, priority or args.priorities[0])
-                    for shift in args.shifts:
-                        record_result(demos, seed, method, priority, shift, checkpoint, run_dir)
-                    if args.adapt and method in ("dp_dit", "fdp_blockwise"):
-                        for shift in (s for s in args.shifts if s != "none"):
-                            shifted = runner.record(task, args.adapt, seed, shift=shift)
-                            tag = f"{method}-{(priority or 'joint').replace('>', '_gt_')}-adapt-{shift}"
-                            adapted = runner.adapt(task, checkpoint, shifted, run_dir / tag, method)
-                            record_result(demos, seed, f"{method}_adapted", priority, shift, adapted, run_dir)
+    def run_unit(demos: int, seed: int, method: str, priority: str) -> None:
+        """Train one method (and its adaptations), evaluate it on every shift."""
+        adapted = args.adapt and method in ("dp_dit", "fdp_blockwise")
+        wanted = [(method, shift) for shift in args.shifts]
+        wanted += [(f"{method}_adapted", shift) for shift in args.shifts if adapted and shift != "none"]
+        if all((task.name, demos, seed, name, priority, shift) in done for name, shift in wanted):
+            return  # published already (results.json is kept in git; runs/ need not be)
+        data = runner.record(task, demos, seed)
+        run_dir = args.root / task.folder / f"{demos}demos" / f"seed{seed}"
+        checkpoint = runner.train_method(task, data, run_dir, method, priority or args.priorities[0])
+        for shift in args.shifts:
+            record_result(demos, seed, method, priority, shift, checkpoint, run_dir)
+        if adapted:
+            for shift in (s for s in args.shifts if s != "none"):
+                shifted = runner.record(task, args.adapt, seed, shift=shift)
+                tag = f"{method}-{(priority or 'joint').replace('>', '_gt_')}-adapt-{shift}"
+                checkpoint_adapted = runner.adapt(task, checkpoint, shifted, run_dir / tag, method)
+                record_result(demos, seed, f"{method}_adapted", priority, shift, checkpoint_adapted, run_dir)
+
+    units = [
+        (demos, seed, method, priority)
+        for demos in args.demos
+        for seed in args.seeds
+        for method in args.methods
+        for priority in ([""] if method in PRIORITY_FREE else args.priorities)
+    ]
+    # Units that share an FDP base wait for it (Runner.train holds a lock per run folder).
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        for finished in [pool.submit(run_unit, *unit) for unit in units]:
+            finished.result()  # re-raise the first failure
     print(markdown_table(summarise(results)))
 
 

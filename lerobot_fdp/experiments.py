@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -56,6 +58,8 @@ class Budget:
     unet_down_dims: tuple[int, ...] = (64, 128, 256)  # LeRobot's UNet at a comparable size
     eval_episodes: int = 50
     eval_batch: int = 25
+    lr: float = 1e-4  # the paper's AdamW learning rate; the same for every method
+    warmup_steps: int = 500
     validation_every: int = 0  # base runs: validate and checkpoint every N steps (0: steps // 4)
     num_workers: int = 2  # data loading dominates small models' steps on CPU
 
@@ -64,7 +68,11 @@ class Budget:
             f"--policy.dim_model={self.dim_model}",
             f"--policy.n_layers={self.n_layers}",
             f"--policy.n_heads={self.n_heads}",
+            *self.optimizer_flags(),
         ]
+
+    def optimizer_flags(self) -> list[str]:
+        return [f"--policy.optimizer_lr={self.lr}", f"--policy.scheduler_warmup_steps={self.warmup_steps}"]
 
 
 @dataclass
@@ -92,12 +100,20 @@ class Runner:
     root: Path
     budget: Budget = field(default_factory=Budget)
     verbose: bool = True
+    _recording: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _runs: dict[Path, threading.Lock] = field(default_factory=dict, repr=False)
 
     # --- steps ------------------------------------------------------------------------------
 
     def record(self, task: Task, episodes: int, seed: int, shift: str = "none") -> Path:
+        """Record ``episodes`` successful demos once (thread-safe: parallel blocks share shifted data)."""
+        with self._recording:
+            return self._record(task, episodes, seed, shift)
+
+    def _record(self, task: Task, episodes: int, seed: int, shift: str) -> Path:
         out = self.root / task.folder / "data" / f"{episodes}demos-seed{seed}-{shift}"
-        if (out / "meta" / "info.json").exists():
+        finished = out.parent / f"{out.name}.done"
+        if finished.exists():
             return out
         command = [
             str(BIN / "lerobot-fdp-record"),
@@ -117,13 +133,21 @@ class Runner:
                 f"in {3 * episodes} rollouts (see {out.parent / f'{out.name}.record.log'}); delete {out} and "
                 "use a longer episode length or another seed."
             )
+        finished.touch()
         return out
 
     def train(
         self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False, steps: int | None = None
     ) -> Path:
+        """Train into ``run`` once; a thread asking for a run another thread is training waits for it."""
+        with self._recording:
+            lock = self._runs.setdefault(run, threading.Lock())
+        with lock:
+            return self._train(task, data, run, flags, validated, steps)
+
+    def _train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool, steps: int | None) -> Path:
         checkpoint = run / "checkpoints" / "last" / "pretrained_model"
-        if (checkpoint / "model.safetensors").exists():
+        if (run / "wall_time.json").exists():  # written once lerobot-train has finished
             return checkpoint
         steps = steps or self.budget.steps
         every = self.budget.validation_every or max(steps // 4, 1)
@@ -201,6 +225,7 @@ class Runner:
             f"--policy.composition={composition}",
             f"--policy.base_path={base_run}",
             "--policy.base_selection=validation",
+            *self.budget.optimizer_flags(),
         ]
         return self.train(task, data, run_dir / f"{method}-{tag}", flags)
 
@@ -217,6 +242,7 @@ class Runner:
                 f"--policy.composition={trained['composition']}",
                 f"--policy.zero_layer={trained['zero_layer']}",
                 f"--policy.base_path={checkpoint}",  # a residual checkpoint: its residual is fine-tuned
+                *self.budget.optimizer_flags(),
             ]
         else:
             flags = [f"--policy.path={checkpoint}"]
@@ -234,11 +260,15 @@ class Runner:
             "--policy.noise_scheduler_type=DDIM",
             "--policy.num_inference_steps=8",
             f"--policy.down_dims=[{','.join(map(str, self.budget.unet_down_dims))}]",
+            *self.budget.optimizer_flags(),
         ]
 
     # --- plumbing ---------------------------------------------------------------------------
 
     def _run(self, command: list[str], log: Path, output: Path) -> None:
+        """Run one step into ``output``; what an interrupted earlier attempt left there is removed."""
+        if output.exists():
+            shutil.rmtree(output)
         log.parent.mkdir(parents=True, exist_ok=True)
         if self.verbose:
             print(f"$ {' '.join(command)}", flush=True)
@@ -261,6 +291,7 @@ def summarise(results: list[dict]) -> dict[tuple, dict]:
     for key, rows in groups.items():
         rates = [row["success"] for row in rows]
         summary[key] = {
+            "rates": [row["success"] for row in sorted(rows, key=lambda row: row["seed"])],
             "mean": statistics.fmean(rates),
             "std": statistics.pstdev(rates) if len(rates) > 1 else 0.0,
             "seeds": len(rows),
@@ -272,14 +303,15 @@ def summarise(results: list[dict]) -> dict[tuple, dict]:
 
 def markdown_table(summary: dict[tuple, dict]) -> str:
     lines = [
-        "| task | demos | method | priority | shift | success % (mean ± std) | seeds | train min/run | eval min/run |",
-        "|---|---:|---|---|---|---:|---:|---:|---:|",
+        "| task | demos | method | priority | shift | success % (mean ± std) | per seed | seeds "
+        "| train min/run | eval min/run |",
+        "|---|---:|---|---|---|---:|---|---:|---:|---:|",
     ]
     for (task, demos, method, priority, shift), value in sorted(summary.items()):
         lines.append(
             f"| {task} | {demos} | {LABELS.get(method, method)} | {priority or '-'} | {shift} "
-            f"| {value['mean']:.1f} ± {value['std']:.1f} | {value['seeds']} "
-            f"| {value['train_min']:.1f} | {value['eval_min']:.1f} |"
+            f"| {value['mean']:.1f} ± {value['std']:.1f} | {' / '.join(f'{rate:.0f}' for rate in value['rates'])} "
+            f"| {value['seeds']} | {value['train_min']:.1f} | {value['eval_min']:.1f} |"
         )
     return "\n".join(lines)
 

@@ -24,7 +24,7 @@ from lerobot_fdp.configuration_fdp import FDPConfig
 from lerobot_fdp.denoiser import ConditionalDiT
 from lerobot_fdp.hub import build_model_card
 from lerobot_fdp.residual import BlockwiseResidual
-from lerobot_fdp.selection import ValidationLoss, write_validation_loss
+from lerobot_fdp.selection import ValidationLoss, validation_draws, write_validation_loss
 
 
 class FDPPolicy(PreTrainedPolicy):
@@ -152,14 +152,17 @@ class FDPPolicy(PreTrainedPolicy):
         observations = self._observations(batch)
         actions = batch[ACTION]
         _check_finite({ACTION: actions})
-        noise = torch.randn_like(actions)
-        timesteps = torch.randint(
-            0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
-        )
+        if self.training:
+            noise = torch.randn_like(actions)
+            timesteps = torch.randint(
+                0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
+            )
+        else:  # lerobot-train's held-out evaluation (--dataset.eval_split): the same draws every round
+            noise, timesteps = validation_draws(actions, self.config.num_train_timesteps, self._validation.batches)
         noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
         predicted = self._training_noise(noisy_actions, timesteps, observations)
         loss = F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2))
-        if not self.training:  # lerobot-train's held-out evaluation (--dataset.eval_split)
+        if not self.training:
             self._validation.add(loss.mean())
         return (loss.mean() if reduction == "mean" else loss), None
 

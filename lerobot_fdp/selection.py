@@ -1,7 +1,8 @@
 """Choosing the base checkpoint by its loss on held-out episodes.
 
 During the base phase, ``lerobot-train --dataset.eval_split=0.1 --eval_steps=N --save_freq=N``
-evaluates the denoising loss on held-out episodes before each checkpoint; the policy records it
+evaluates the denoising loss on held-out episodes before each checkpoint (the same noise and
+timesteps for every checkpoint, so they are compared on identical draws); the policy records it
 and writes ``validation.json`` next to the checkpoint's weights. The residual phase, given
 ``--policy.base_path=<base run dir> --policy.base_selection=validation``, takes the checkpoint with
 the lowest recorded loss (the paper's ablation found this best).
@@ -17,6 +18,23 @@ import torch
 from torch import Tensor
 
 VALIDATION_FILE = "validation.json"
+VALIDATION_SEED = 0
+
+
+def validation_draws(actions: Tensor, num_train_timesteps: int, batch_index: int) -> tuple[Tensor, Tensor]:
+    """Noise (B, H, A) and timesteps (B,) for the ``batch_index``-th held-out batch of a round.
+
+    Every round (every checkpoint) scores the same held-out frames with the same noise, at timesteps
+    spread evenly over the schedule, so checkpoints are compared on identical draws: with a held-out
+    set of one or two episodes, fresh random draws per round make the choice mostly noise.
+    """
+    generator = torch.Generator().manual_seed(VALIDATION_SEED + batch_index)
+    noise = torch.randn(actions.shape, generator=generator).to(device=actions.device, dtype=actions.dtype)
+    size = actions.shape[0]
+    offset = torch.rand((), generator=generator)
+    timesteps = ((torch.arange(size) + offset) * num_train_timesteps / size).long()
+    order = torch.randperm(size, generator=generator)  # decorrelate timestep from frame order
+    return noise, timesteps[order].clamp(max=num_train_timesteps - 1).to(actions.device)
 
 
 class ValidationLoss:
@@ -32,6 +50,11 @@ class ValidationLoss:
         loss = loss.detach().float()
         self._sum = loss if self._sum is None else self._sum + loss
         self._count += 1
+
+    @property
+    def batches(self) -> int:
+        """Held-out batches scored so far in the current round."""
+        return self._count
 
     def close_round(self) -> None:
         if self._sum is None:

@@ -1,8 +1,12 @@
-"""The experiment runner's bookkeeping: per-setting aggregation over seeds and the published table."""
+"""The experiment runner's bookkeeping: resuming, shared base runs, aggregation over seeds, the published table."""
+
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from lerobot_fdp.experiments import markdown_table, plot, summarise
+from lerobot_fdp.experiments import Runner, Task, markdown_table, plot, summarise
 
 
 def row(seed, success, method="fdp_blockwise", shift="none"):
@@ -17,7 +21,54 @@ def test_summary_is_mean_and_std_over_seeds(tmp_path):
     assert fdp["mean"] == pytest.approx(50.0) and fdp["std"] == pytest.approx(8.1650, abs=1e-3)
     assert fdp["seeds"] == 3 and fdp["train_min"] == pytest.approx(2.0)
     table = markdown_table(summary)
-    assert "| door | 10 | FDP blockwise | prop>vision | none | 50.0 ± 8.2 | 3 | 2.0 | 1.0 |" in table
-    assert "| door | 10 | DP-DiT | prop>vision | none | 10.0 ± 0.0 | 1 |" in table
+    assert "| door | 10 | FDP blockwise | prop>vision | none | 50.0 ± 8.2 | 40 / 60 / 50 | 3 | 2.0 | 1.0 |" in table
+    assert "| door | 10 | DP-DiT | prop>vision | none | 10.0 ± 0.0 | 10 | 1 |" in table
     plot(summary, tmp_path / "results.png")
     assert (tmp_path / "results.png").stat().st_size > 10_000
+
+
+def test_a_step_reruns_from_scratch_over_what_an_interrupted_attempt_left(tmp_path):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "checkpoints" / "half-written").write_text("stale")
+    runner = Runner(tmp_path, verbose=False)
+    script = f"import pathlib; p = pathlib.Path({str(out)!r}); p.mkdir(); (p / 'fresh').write_text('ok')"
+    runner._run([sys.executable, "-c", script], tmp_path / "run.log", out)
+    assert sorted(p.name for p in out.iterdir()) == ["fresh"]
+
+
+def test_a_base_run_with_intermediate_checkpoints_but_no_finish_is_trained_again(tmp_path, monkeypatch):
+    run = tmp_path / "base"
+    (run / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+    (run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").write_bytes(b"step 250 of 1000")
+    calls = []
+    monkeypatch.setattr(Runner, "_run", lambda self, command, log, output: calls.append(output))
+    runner = Runner(tmp_path, verbose=False)
+    runner.train(Task("metaworld", "push-v3"), tmp_path / "data", run, [])
+    assert calls == [run]  # not taken as finished
+    runner.train(Task("metaworld", "push-v3"), tmp_path / "data", run, [])
+    assert calls == [run]  # finished now (wall_time.json written): not run again
+
+
+def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
+    calls = []
+
+    def slow_run(self, command, log, output):
+        calls.append(output)
+        time.sleep(0.2)
+        output.mkdir(parents=True, exist_ok=True)
+
+    monkeypatch.setattr(Runner, "_run", slow_run)
+    runner = Runner(tmp_path, verbose=False)
+    task = Task("metaworld", "push-v3")
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        futures = [
+            pool.submit(runner.train_method, task, tmp_path / "data", tmp_path / "seed0", method, "prop>env-state")
+            for method in ("poco", "fdp_output", "fdp_blockwise")
+        ]
+        checkpoints = [future.result() for future in futures]
+    runs = sorted(path.name for path in calls)
+    assert runs == ["base-prop_gt_env-state", "fdp_blockwise-prop_gt_env-state", "fdp_output-prop_gt_env-state",
+                    "poco-prop_gt_env-state"]
+    assert [c.parts[-4] for c in checkpoints] == ["poco-prop_gt_env-state", "fdp_output-prop_gt_env-state",
+                                                  "fdp_blockwise-prop_gt_env-state"]

@@ -7,6 +7,7 @@ import torch
 from conftest import ACTION_DIM, random_batch, tiny_config
 
 from lerobot_fdp.modeling_fdp import FDPPolicy
+from lerobot_fdp.selection import validation_draws
 
 OBS_KEYS = ("observation.state", "observation.environment_state", "observation.images.top")
 
@@ -59,6 +60,30 @@ def test_base_loss_falls_on_a_fixed_batch():
         loss.backward()
         optimizer.step()
     assert mean_loss() < 0.5 * before
+
+
+def test_validation_scores_every_round_on_the_same_draws():
+    """Held-out loss (eval mode) uses fixed noise and evenly spread timesteps: two rounds of the same
+    weights give the identical loss, while training-mode losses are fresh draws."""
+    torch.manual_seed(0)
+    policy = FDPPolicy(tiny_config(priority="prop,env-state"))
+    batches = [random_batch(batch_size=8, seed=seed) for seed in (1, 2)]
+
+    def validation_round():
+        policy.eval()
+        losses = [policy.forward(batch)[0] for batch in batches]
+        policy.train()  # closes the round
+        return losses, policy._validation.last
+
+    first_losses, first = validation_round()
+    torch.manual_seed(123)  # the global RNG must not matter
+    second_losses, second = validation_round()
+    assert first == second and all(torch.equal(a, b) for a, b in zip(first_losses, second_losses, strict=True))
+    assert not torch.equal(first_losses[0], first_losses[1])  # batches get different draws
+    assert policy.forward(batches[0])[0].item() != first_losses[0].item()  # training mode: random draws
+    noise, timesteps = validation_draws(batches[0]["action"], 96, batch_index=0)
+    assert noise.shape == batches[0]["action"].shape
+    assert sorted((timesteps // 12).tolist()) == list(range(8))  # one timestep in each eighth of the schedule
 
 
 def test_base_ignores_deprioritized_modalities():
