@@ -100,14 +100,15 @@ class Runner:
     root: Path
     budget: Budget = field(default_factory=Budget)
     verbose: bool = True
-    _recording: threading.Lock = field(default_factory=threading.Lock, repr=False)
-    _runs: dict[Path, threading.Lock] = field(default_factory=dict, repr=False)
+    _locks: dict[Path, threading.Lock] = field(default_factory=dict, repr=False)
+    _locks_guard: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     # --- steps ------------------------------------------------------------------------------
 
     def record(self, task: Task, episodes: int, seed: int, shift: str = "none") -> Path:
-        """Record ``episodes`` successful demos once (thread-safe: parallel blocks share shifted data)."""
-        with self._recording:
+        """Record ``episodes`` successful demos once; a thread asking for data another thread is
+        recording waits for it (parallel units share their demos and shifted data)."""
+        with self._lock_for(self.root / task.folder / "data" / f"{episodes}demos-seed{seed}-{shift}"):
             return self._record(task, episodes, seed, shift)
 
     def _record(self, task: Task, episodes: int, seed: int, shift: str) -> Path:
@@ -140,9 +141,7 @@ class Runner:
         self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False, steps: int | None = None
     ) -> Path:
         """Train into ``run`` once; a thread asking for a run another thread is training waits for it."""
-        with self._recording:
-            lock = self._runs.setdefault(run, threading.Lock())
-        with lock:
+        with self._lock_for(run):
             return self._train(task, data, run, flags, validated, steps)
 
     def _train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool, steps: int | None) -> Path:
@@ -265,6 +264,11 @@ class Runner:
 
     # --- plumbing ---------------------------------------------------------------------------
 
+    def _lock_for(self, output: Path) -> threading.Lock:
+        """One lock per output folder: steps writing different folders run in parallel."""
+        with self._locks_guard:
+            return self._locks.setdefault(output, threading.Lock())
+
     def _run(self, command: list[str], log: Path, output: Path) -> None:
         """Run one step into ``output``; what an interrupted earlier attempt left there is removed."""
         if output.exists():
@@ -289,9 +293,9 @@ def summarise(results: list[dict]) -> dict[tuple, dict]:
         groups[(row["task"], row["demos"], row["method"], row["priority"], row["shift"])].append(row)
     summary = {}
     for key, rows in groups.items():
-        rates = [row["success"] for row in rows]
+        rates = [row["success"] for row in sorted(rows, key=lambda row: row["seed"])]
         summary[key] = {
-            "rates": [row["success"] for row in sorted(rows, key=lambda row: row["seed"])],
+            "rates": rates,
             "mean": statistics.fmean(rates),
             "std": statistics.pstdev(rates) if len(rates) > 1 else 0.0,
             "seeds": len(rows),
