@@ -72,3 +72,20 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                     "poco-prop_gt_env-state"]
     assert [c.parts[-4] for c in checkpoints] == ["poco-prop_gt_env-state", "fdp_output-prop_gt_env-state",
                                                   "fdp_blockwise-prop_gt_env-state"]
+
+
+def test_episode_stats_count_episodes_that_reached_each_reward_level():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "episode_stats.py"
+    spec = importlib.util.spec_from_file_location("episode_stats", path)
+    episode_stats = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(episode_stats)
+    eval_info = {"per_task": [
+        {"metrics": {"max_rewards": [-0.2, 1.9, 10.0], "sum_rewards": [-100.0, 50.0, 2000.0], "successes": [False] * 3}},
+        {"metrics": {"max_rewards": [20.0], "sum_rewards": [150.0], "successes": [True]}},
+    ]}
+    stats = episode_stats.episode_stats(eval_info, above=[1.5, 9.5])
+    assert stats == {"episodes": 4, "success %": 25.0, "mean return": 525.0,
+                     "max reward >= 1.5 (%)": 75.0, "max reward >= 9.5 (%)": 50.0}
