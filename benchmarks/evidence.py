@@ -62,9 +62,17 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=0)
     parser.add_argument("--lr", type=float, default=Budget.lr)
     parser.add_argument("--warmup", type=int, default=Budget.warmup_steps)
+    parser.add_argument("--device", default=Budget.device, help="torch device of every run: cpu, cuda, ...")
+    parser.add_argument(
+        "--num-workers", type=int, default=None,
+        help=f"data loader workers per run (default: {Budget.num_workers} with --jobs 1, else 0: one core per run)",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="trainings/evaluations run at once (one core each)")
     args = parser.parse_args()
 
+    num_workers = args.num_workers
+    if num_workers is None:  # two-core default: loader workers for one run, in-process loading for several
+        num_workers = Budget.num_workers if args.jobs == 1 else 0
     budget = Budget(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -74,7 +82,8 @@ def main() -> None:
         eval_episodes=args.episodes,
         lr=args.lr,
         warmup_steps=args.warmup,
-        num_workers=Budget.num_workers if args.jobs == 1 else 0,
+        num_workers=num_workers,
+        device=args.device,
     )
     runner = Runner(args.root, budget)
     task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length)

@@ -62,6 +62,7 @@ class Budget:
     warmup_steps: int = 500
     validation_every: int = 0  # base runs: validate and checkpoint every N steps (0: steps // 4)
     num_workers: int = 2  # data loading dominates small models' steps on CPU
+    device: str = "cpu"  # --policy.device of every training and evaluation (e.g. "cuda")
 
     def fdp_flags(self) -> list[str]:
         return [
@@ -161,7 +162,7 @@ class Runner:
             f"--num_workers={self.budget.num_workers}",
             "--wandb.enable=false",
             "--policy.push_to_hub=false",
-            "--policy.device=cpu",
+            f"--policy.device={self.budget.device}",
             f"--output_dir={run}",
             *flags,
         ]
@@ -179,7 +180,7 @@ class Runner:
         command = [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
-            "--policy.device=cpu",
+            f"--policy.device={self.budget.device}",
             f"--env.type={task.env_type}",
             f"--env.task={task.name}",
             f"--env.image_size={task.image_size}",

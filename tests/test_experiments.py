@@ -3,6 +3,7 @@
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 
@@ -50,6 +51,25 @@ def test_a_base_run_with_intermediate_checkpoints_but_no_finish_is_trained_again
     assert calls == [run]  # finished now (wall_time.json written): not run again
 
 
+def test_every_training_and_evaluation_runs_on_the_budget_device(tmp_path, monkeypatch):
+    from lerobot_fdp.experiments import Budget
+
+    commands = []
+
+    def record(self, command, log, output):
+        commands.append(command)
+        output.mkdir(parents=True, exist_ok=True)
+        (output / "eval_info.json").write_text('{"overall": {"pc_success": 0.0}}')
+
+    monkeypatch.setattr(Runner, "_run", record)
+    runner = Runner(tmp_path, Budget(device="cuda"), verbose=False)
+    task = Task("metaworld", "push-v3")
+    checkpoint = runner.train_method(task, tmp_path / "data", tmp_path / "seed0", "fdp_blockwise", "prop>env-state")
+    runner.evaluate(task, checkpoint, tmp_path / "eval")
+    assert [Path(c[0]).name for c in commands] == ["lerobot-train", "lerobot-train", "lerobot-eval"]
+    assert all("--policy.device=cuda" in c and "--policy.device=cpu" not in c for c in commands)
+
+
 def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
     calls = []
 
@@ -76,7 +96,6 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
 
 def test_episode_stats_count_episodes_that_reached_each_reward_level():
     import importlib.util
-    from pathlib import Path
 
     path = Path(__file__).parents[1] / "benchmarks" / "episode_stats.py"
     spec = importlib.util.spec_from_file_location("episode_stats", path)
