@@ -109,11 +109,11 @@ class Runner:
     def record(self, task: Task, episodes: int, seed: int, shift: str = "none") -> Path:
         """Record ``episodes`` successful demos once; a thread asking for data another thread is
         recording waits for it (parallel units share their demos and shifted data)."""
-        with self._lock_for(self.root / task.folder / "data" / f"{episodes}demos-seed{seed}-{shift}"):
-            return self._record(task, episodes, seed, shift)
-
-    def _record(self, task: Task, episodes: int, seed: int, shift: str) -> Path:
         out = self.root / task.folder / "data" / f"{episodes}demos-seed{seed}-{shift}"
+        with self._lock_for(out):
+            return self._record(task, episodes, seed, shift, out)
+
+    def _record(self, task: Task, episodes: int, seed: int, shift: str, out: Path) -> Path:
         finished = out.parent / f"{out.name}.done"
         if finished.exists():
             return out
