@@ -40,8 +40,8 @@ LABELS = {
     "cfg": "CFG (w=0.1)",
     "fdp_output": "FDP output",
     "fdp_blockwise": "FDP blockwise",
-    "fdp_blockwise_adapted": "FDP blockwise + 5 shifted demos",
-    "dp_dit_adapted": "DP-DiT + 5 shifted demos",
+    "fdp_blockwise_adapted": "FDP blockwise, residual adapted to the shift",
+    "dp_dit_adapted": "DP-DiT, fine-tuned to the shift",
 }
 PRIORITY_FREE = ("dp_dit", "diffusion")  # methods that condition jointly: no priority order
 

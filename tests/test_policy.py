@@ -99,6 +99,28 @@ def test_base_ignores_deprioritized_modalities():
     assert not torch.equal(policy.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(moved, noise=noise))
 
 
+def test_a_feature_named_in_no_group_is_never_read(tmp_path):
+    """The vision benchmark's datasets also hold the object state; `prop>vision` must not see it, in
+    the base or the residual, and a batch without it is accepted."""
+    torch.manual_seed(0)
+    base = FDPPolicy(tiny_config(priority="prop>vision"))
+    base.save_pretrained(tmp_path / "base")
+    fdp = FDPPolicy(tiny_config(priority="prop>vision", phase="residual", base_path=str(tmp_path / "base")))
+    with torch.no_grad():  # a live residual: its zero layers no longer hide anything
+        for p in fdp.residual.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    fdp.eval()
+    obs = observations(random_batch())
+    noise = torch.randn(4, fdp.config.horizon, ACTION_DIM)
+    reference = fdp.predict_action_chunk(obs, noise=noise)
+    shifted = dict(obs, **{"observation.environment_state": obs["observation.environment_state"] + 5.0})
+    assert torch.equal(reference, fdp.predict_action_chunk(shifted, noise=noise))
+    without = {key: value for key, value in obs.items() if key != "observation.environment_state"}
+    assert torch.equal(reference, fdp.predict_action_chunk(without, noise=noise))
+    recoloured = dict(obs, **{"observation.images.top": torch.rand_like(obs["observation.images.top"])})
+    assert not torch.equal(reference, fdp.predict_action_chunk(recoloured, noise=noise))
+
+
 @pytest.mark.parametrize(
     ("composition", "zero_layer"), [("blockwise", "conv"), ("blockwise", "linear"), ("output", "conv")]
 )
