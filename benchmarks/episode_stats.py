@@ -8,13 +8,18 @@ at least once:
 
     .venv/bin/python benchmarks/episode_stats.py benchmarks/results/door-lowdim --above 1.5 9.5
 
-Arguments are ``eval_info.json`` files or folders searched for them.
+Arguments are ``eval_info.json`` files or folders searched for them. ``--over-seeds`` merges the runs
+whose paths differ only in their ``seed<N>`` folder into one row of mean ± std over seeds:
+
+    .venv/bin/python benchmarks/episode_stats.py benchmarks/results/door-lowdim-3000 --above 1.5 9.5 --over-seeds
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
+import statistics
 from pathlib import Path
 
 
@@ -42,18 +47,43 @@ def episode_stats(eval_info: dict, above: list[float]) -> dict:
     return stats
 
 
+def over_seeds(rows: list[tuple[Path, dict]]) -> list[tuple[str, dict[str, str]]]:
+    """One row per run with its ``seed<N>`` folder replaced by ``seed*``: each statistic as mean ± std."""
+    groups: dict[str, list[dict]] = {}
+    for path, stats in rows:
+        parts = ["seed*" if re.fullmatch(r"seed\d+", part) else part for part in path.parent.parts]
+        groups.setdefault(str(Path(*parts)), []).append(stats)
+    merged = []
+    for run, group in sorted(groups.items()):
+        cells = {"seeds": str(len(group))}
+        for name in group[0]:
+            values = [stats[name] for stats in group]
+            if name == "episodes":
+                cells[name] = "/".join(f"{value:.0f}" for value in values)
+                continue
+            std = statistics.pstdev(values) if len(values) > 1 else 0.0
+            cells[name] = f"{statistics.fmean(values):.1f} ± {std:.1f}"
+        merged.append((run, cells))
+    return merged
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("paths", nargs="+", type=Path)
     parser.add_argument("--above", nargs="*", type=float, default=[], help="max-reward thresholds to count")
+    parser.add_argument("--over-seeds", action="store_true", help="one row of mean ± std per run over its seeds")
     args = parser.parse_args()
     rows = [(path, episode_stats(json.loads(path.read_text()), args.above)) for path in eval_files(args.paths)]
-    columns = list(rows[0][1])
+    if args.over_seeds:
+        table = over_seeds(rows)
+    else:
+        table = [(str(path.parent), {name: f"{value:.0f}" if name == "episodes" else f"{value:.1f}"
+                                     for name, value in stats.items()}) for path, stats in rows]
+    columns = list(table[0][1])
     print("| eval run | " + " | ".join(columns) + " |")
     print("|---|" + "---:|" * len(columns))
-    for path, stats in rows:
-        cells = [f"{value:.0f}" if name == "episodes" else f"{value:.1f}" for name, value in stats.items()]
-        print(f"| {path.parent} | " + " | ".join(cells) + " |")
+    for run, cells in table:
+        print(f"| {run} | " + " | ".join(cells.values()) + " |")
 
 
 if __name__ == "__main__":

@@ -94,13 +94,18 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                                                   "fdp_blockwise-prop_gt_env-state"]
 
 
-def test_episode_stats_count_episodes_that_reached_each_reward_level():
+def load_episode_stats():
     import importlib.util
 
     path = Path(__file__).parents[1] / "benchmarks" / "episode_stats.py"
     spec = importlib.util.spec_from_file_location("episode_stats", path)
     episode_stats = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(episode_stats)
+    return episode_stats
+
+
+def test_episode_stats_count_episodes_that_reached_each_reward_level():
+    episode_stats = load_episode_stats()
     eval_info = {"per_task": [
         {"metrics": {"max_rewards": [-0.2, 1.9, 10.0], "sum_rewards": [-100.0, 50.0, 2000.0], "successes": [False] * 3}},
         {"metrics": {"max_rewards": [20.0], "sum_rewards": [150.0], "successes": [True]}},
@@ -108,3 +113,18 @@ def test_episode_stats_count_episodes_that_reached_each_reward_level():
     stats = episode_stats.episode_stats(eval_info, above=[1.5, 9.5])
     assert stats == {"episodes": 4, "success %": 25.0, "mean return": 525.0,
                      "max reward >= 1.5 (%)": 75.0, "max reward >= 9.5 (%)": 50.0}
+
+
+def test_episode_stats_over_seeds_merge_only_runs_that_differ_in_their_seed():
+    episode_stats = load_episode_stats()
+    def stats(success):
+        return {"episodes": 50, "success %": success, "mean return": 2 * success}
+    rows = [(Path("r/10demos/seed0/eval/dp_dit-joint-none/eval_info.json"), stats(10.0)),
+            (Path("r/10demos/seed1/eval/dp_dit-joint-none/eval_info.json"), stats(30.0)),
+            (Path("r/25demos/seed0/eval/dp_dit-joint-none/eval_info.json"), stats(40.0))]
+    assert episode_stats.over_seeds(rows) == [
+        ("r/10demos/seed*/eval/dp_dit-joint-none",
+         {"seeds": "2", "episodes": "50/50", "success %": "20.0 ± 10.0", "mean return": "40.0 ± 20.0"}),
+        ("r/25demos/seed*/eval/dp_dit-joint-none",
+         {"seeds": "1", "episodes": "50", "success %": "40.0 ± 0.0", "mean return": "80.0 ± 0.0"}),
+    ]
