@@ -61,8 +61,7 @@ def over_seeds(rows: list[tuple[Path, dict]]) -> list[tuple[str, dict[str, str]]
             if name == "episodes":
                 cells[name] = "/".join(f"{value:.0f}" for value in values)
                 continue
-            std = statistics.pstdev(values) if len(values) > 1 else 0.0
-            cells[name] = f"{statistics.fmean(values):.1f} ± {std:.1f}"
+            cells[name] = f"{statistics.fmean(values):.1f} ± {statistics.pstdev(values):.1f}"
         merged.append((run, cells))
     return merged
 
