@@ -13,6 +13,8 @@ Vision task (state + camera only), robustness to shifts and few-shot adaptation 
 
 Finished steps are skipped, so rerunning the same command resumes. Results accumulate in
 ``<root>/results.json``; ``results.md`` and ``results.png`` are rewritten after every evaluation.
+Several runners may share a root (another seed in another shell): each row is merged into
+``results.json`` under a file lock, so none overwrites another's rows.
 ``--jobs 2`` runs two trainings or evaluations at once, each process on one core with in-process data
 loading: on 2 cores that trains ~1.5x faster than one run with two loader workers.
 """
@@ -20,9 +22,12 @@ loading: on 2 cores that trains ~1.5x faster than one run with two loader worker
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 from lerobot_fdp.experiments import (
@@ -38,6 +43,29 @@ from lerobot_fdp.experiments import (
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps")
+KEY_FIELDS = ("task", "demos", "seed", "method", "priority", "shift")
+
+
+@contextmanager
+def root_lock(root: Path):
+    """Hold an exclusive lock on ``root`` across processes: runners that share a root take turns."""
+    with open(root / ".results.lock", "w") as guard:
+        fcntl.flock(guard, fcntl.LOCK_EX)
+        yield
+
+
+def merge_row(results_file: Path, row: dict) -> list[dict]:
+    """Add ``row`` to the rows on disk (replacing one with its key), write them back, return them all.
+
+    Call it under ``root_lock``: re-reading the file is what keeps the rows other runners wrote.
+    """
+    rows = json.loads(results_file.read_text()) if results_file.exists() else []
+    key = tuple(row[name] for name in KEY_FIELDS)
+    rows = [r for r in rows if tuple(r[name] for name in KEY_FIELDS) != key] + [row]
+    partial = results_file.with_suffix(".json.partial")
+    partial.write_text(json.dumps(rows, indent=1))
+    os.replace(partial, results_file)  # a reader never sees half a file
+    return rows
 
 
 def main() -> None:
@@ -107,13 +135,12 @@ def main() -> None:
         overall = runner.evaluate(task, checkpoint, out, shift)
         train_s = json.loads((checkpoint.parent.parent.parent / "wall_time.json").read_text())["train_s"]
         eval_s = json.loads((out / "wall_time.json").read_text())["eval_s"]
-        row = dict(zip(("task", "demos", "seed", "method", "priority", "shift"), key, strict=True))
+        row = dict(zip(KEY_FIELDS, key, strict=True))
         row |= {"success": overall["pc_success"], "episodes": overall["n_episodes"], "train_s": train_s, "eval_s": eval_s}
         row |= setting
-        with lock:
-            results.append(row)
+        with lock, root_lock(args.root):
+            results[:] = merge_row(results_file, row)
             done.add(key)
-            results_file.write_text(json.dumps(results, indent=1))
             summary = summarise(results)
             (args.root / "results.md").write_text(markdown_table(summary) + "\n")
             plot(summary, args.root / "results.png")

@@ -1,5 +1,6 @@
 """The experiment runner's bookkeeping: resuming, shared base runs, aggregation over seeds, the published table."""
 
+import json
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -94,18 +95,55 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                                                   "fdp_blockwise-prop_gt_env-state"]
 
 
-def load_episode_stats():
+BENCHMARKS = Path(__file__).parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str):
     import importlib.util
 
-    path = Path(__file__).parents[1] / "benchmarks" / "episode_stats.py"
-    spec = importlib.util.spec_from_file_location("episode_stats", path)
-    episode_stats = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(episode_stats)
-    return episode_stats
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def result_row(seed: int, method: str, success: float) -> dict:
+    return {"task": "door", "demos": 10, "seed": seed, "method": method, "priority": "", "shift": "none",
+            "success": success}
+
+
+def test_evidence_merge_row_keeps_rows_another_runner_wrote_to_the_same_root(tmp_path):
+    evidence = load_benchmark("evidence")
+    results_file = tmp_path / "results.json"
+    evidence.merge_row(results_file, result_row(0, "dp_dit", 10.0))  # runner A
+    rows = evidence.merge_row(results_file, result_row(1, "dp_dit", 30.0))  # runner B, started before A wrote
+    assert [(r["seed"], r["success"]) for r in rows] == [(0, 10.0), (1, 30.0)]
+    rows = evidence.merge_row(results_file, result_row(0, "dp_dit", 12.0))  # the same unit again replaces its row
+    assert [(r["seed"], r["success"]) for r in rows] == [(1, 30.0), (0, 12.0)]
+    assert json.loads(results_file.read_text()) == rows
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_evidence_root_lock_excludes_every_other_holder_until_released(tmp_path):
+    import fcntl
+
+    evidence = load_benchmark("evidence")
+
+    def try_lock() -> bool:  # what another runner's process would get: its own open file, its own flock
+        with open(tmp_path / ".results.lock", "a") as other:
+            try:
+                fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return False
+            return True
+
+    with evidence.root_lock(tmp_path):
+        assert not try_lock()
+    assert try_lock()
 
 
 def test_episode_stats_count_episodes_that_reached_each_reward_level():
-    episode_stats = load_episode_stats()
+    episode_stats = load_benchmark("episode_stats")
     eval_info = {"per_task": [
         {"metrics": {"max_rewards": [-0.2, 1.9, 10.0], "sum_rewards": [-100.0, 50.0, 2000.0], "successes": [False] * 3}},
         {"metrics": {"max_rewards": [20.0], "sum_rewards": [150.0], "successes": [True]}},
@@ -116,7 +154,7 @@ def test_episode_stats_count_episodes_that_reached_each_reward_level():
 
 
 def test_episode_stats_over_seeds_merge_only_runs_that_differ_in_their_seed():
-    episode_stats = load_episode_stats()
+    episode_stats = load_benchmark("episode_stats")
     def stats(success):
         return {"episodes": 50, "success %": success, "mean return": 2 * success}
     rows = [(Path("r/10demos/seed0/eval/dp_dit-joint-none/eval_info.json"), stats(10.0)),
