@@ -46,6 +46,11 @@ BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr"
 KEY_FIELDS = ("task", "demos", "seed", "method", "priority", "shift")
 
 
+def row_key(row: dict) -> tuple:
+    """What identifies a result: one evaluation of one trained unit."""
+    return tuple(row[name] for name in KEY_FIELDS)
+
+
 @contextmanager
 def root_lock(root: Path):
     """Hold an exclusive lock on ``root`` across processes: runners that share a root take turns."""
@@ -60,8 +65,7 @@ def merge_row(results_file: Path, row: dict) -> list[dict]:
     Call it under ``root_lock``: re-reading the file is what keeps the rows other runners wrote.
     """
     rows = json.loads(results_file.read_text()) if results_file.exists() else []
-    key = tuple(row[name] for name in KEY_FIELDS)
-    rows = [r for r in rows if tuple(r[name] for name in KEY_FIELDS) != key] + [row]
+    rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
     partial = results_file.with_suffix(".json.partial")
     partial.write_text(json.dumps(rows, indent=1))
     os.replace(partial, results_file)  # a reader never sees half a file
@@ -117,7 +121,7 @@ def main() -> None:
     task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length)
     results_file = args.root / "results.json"
     results = json.loads(results_file.read_text()) if results_file.exists() else []
-    done = {(r["task"], r["demos"], r["seed"], r["method"], r["priority"], r["shift"]) for r in results}
+    done = {row_key(r) for r in results}
     setting = {name: getattr(budget, name) for name in BUDGET_FIELDS}
     for row in results:
         held = {name: row.get(name) for name in BUDGET_FIELDS}
@@ -140,7 +144,7 @@ def main() -> None:
         row |= setting
         with lock, root_lock(args.root):
             results[:] = merge_row(results_file, row)
-            done.add(key)
+            done.update(map(row_key, results))  # other runners' rows count as done too
             summary = summarise(results)
             (args.root / "results.md").write_text(markdown_table(summary) + "\n")
             plot(summary, args.root / "results.png")
