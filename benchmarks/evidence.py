@@ -15,6 +15,8 @@ Finished steps are skipped, so rerunning the same command resumes. Results accum
 ``<root>/results.json``; ``results.md`` and ``results.png`` are rewritten after every evaluation.
 Several runners may share a root (another seed in another shell): each row is merged into
 ``results.json`` under a file lock, so none overwrites another's rows.
+Stopping a runner (Ctrl-C, or SIGTERM) stops its running trainings and evaluations with their data
+workers, so none keeps a core busy unrecorded; rerunning resumes after the last finished step.
 ``--jobs 2`` runs two trainings or evaluations at once, each process on one core with in-process data
 loading: on 2 cores that trains ~1.5x faster than one run with two loader workers.
 """
@@ -26,7 +28,6 @@ import fcntl
 import json
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -177,9 +178,7 @@ def main() -> None:
         for priority in ([""] if method in PRIORITY_FREE else args.priorities)
     ]
     # Units that share an FDP base wait for it (Runner.train holds a lock per run folder).
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        for finished in [pool.submit(run_unit, *unit) for unit in units]:
-            finished.result()  # re-raise the first failure
+    runner.run_parallel(run_unit, units, jobs=args.jobs)
     print(markdown_table(summarise(results)))
 
 

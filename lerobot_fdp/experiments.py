@@ -11,14 +11,19 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from lerobot_fdp.priority import ALIASES
 
 BIN = Path(sys.executable).parent
 ENV = {
@@ -44,6 +49,18 @@ LABELS = {
     "dp_dit_adapted": "DP-DiT, fine-tuned to the shift",
 }
 PRIORITY_FREE = ("dp_dit", "diffusion")  # methods that condition jointly: no priority order
+
+
+def joint_order(priority: str) -> str:
+    """The one-group priority DP-DiT is trained with: the modalities of ``priority`` in the alias
+    order (``prop`` first), whichever order ``priority`` gives them, so every seed conditions alike.
+
+    >>> joint_order("env-state>prop")
+    'prop,env-state'
+    """
+    entries = priority.replace(">", ",").split(",")
+    rank = {alias: index for index, alias in enumerate(ALIASES)}
+    return ",".join(sorted(entries, key=lambda entry: rank.get(entry, len(rank))))
 
 
 @dataclass
@@ -103,6 +120,8 @@ class Runner:
     verbose: bool = True
     _locks: dict[Path, threading.Lock] = field(default_factory=dict, repr=False)
     _locks_guard: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _steps: set[subprocess.Popen] = field(default_factory=set, repr=False)  # the commands running now
+    _stopped: threading.Event = field(default_factory=threading.Event, repr=False)
 
     # --- steps ------------------------------------------------------------------------------
 
@@ -206,9 +225,9 @@ class Runner:
     def train_method(self, task: Task, data: Path, run_dir: Path, method: str, priority: str) -> Path:
         """Train ``method`` (FDP and PoCo reuse the base run of their priority) and return its checkpoint."""
         budget = self.budget.fdp_flags()
-        joint = priority.replace(">", ",")
         if method == "dp_dit":
-            return self.train(task, data, run_dir / "dp_dit", ["--policy.type=fdp", f"--policy.priority={joint}", *budget])
+            flags = ["--policy.type=fdp", f"--policy.priority={joint_order(priority)}", *budget]
+            return self.train(task, data, run_dir / "dp_dit", flags)
         if method == "diffusion":
             return self.train(task, data, run_dir / "diffusion", self.diffusion_flags())
         tag = priority.replace(">", "_gt_").replace(",", "+")
@@ -271,17 +290,87 @@ class Runner:
             return self._locks.setdefault(output, threading.Lock())
 
     def _run(self, command: list[str], log: Path, output: Path) -> None:
-        """Run one step into ``output``; what an interrupted earlier attempt left there is removed."""
+        """Run one step into ``output``; what an interrupted earlier attempt left there is removed.
+
+        The command runs in its own process group, so stopping it also stops what it started
+        (``lerobot-train``'s data-loading workers); it stays in the runner's session, so ``nice``
+        on the runner still ranks its steps against other work."""
         if output.exists():
             shutil.rmtree(output)
         log.parent.mkdir(parents=True, exist_ok=True)
         if self.verbose:
             print(f"$ {' '.join(command)}", flush=True)
         with open(log, "w") as handle:
-            result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=ENV)
-        if result.returncode != 0:
+            with self._locks_guard:  # stop() either sees this step or it never starts
+                if self._stopped.is_set():
+                    raise RuntimeError(f"The runner was stopped: {output} is not started.")
+                step = subprocess.Popen(
+                    command, stdout=handle, stderr=subprocess.STDOUT, env=ENV, process_group=0
+                )
+                self._steps.add(step)
+            try:
+                returncode = step.wait()
+            except BaseException:  # Ctrl-C while this thread waits: the step must not outlive the runner
+                _stop_group(step)
+                raise
+            finally:
+                with self._locks_guard:
+                    self._steps.discard(step)
+        if returncode != 0:
             tail = log.read_text()[-2500:]
-            raise RuntimeError(f"Command failed ({result.returncode}), log {log}:\n{tail}")
+            raise RuntimeError(f"Command failed ({returncode}), log {log}:\n{tail}")
+
+    def stop(self) -> None:
+        """Stop every running step with its process group and start no more."""
+        self._stopped.set()
+        with self._locks_guard:
+            running = list(self._steps)
+        for step in running:
+            _stop_group(step)
+
+    def run_parallel(self, unit: Callable[..., None], units: Iterable[tuple], jobs: int) -> None:
+        """Run ``unit(*args)`` for every ``args`` in ``units``, ``jobs`` at a time.
+
+        A unit that fails does not stop the others; the first failure is raised once every unit has
+        finished. SIGTERM or Ctrl-C stops the running steps (no orphaned ``lerobot-train`` keeps a
+        core busy) and cancels the units not started yet."""
+        pool = ThreadPoolExecutor(max_workers=jobs)
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, _exit_on_signal)
+        try:
+            futures = [pool.submit(unit, *args) for args in units]
+            for future in futures:
+                future.exception()  # wait for every unit
+            for future in futures:
+                future.result()  # re-raise the first failure
+        except (KeyboardInterrupt, SystemExit):
+            pool.shutdown(wait=False, cancel_futures=True)
+            self.stop()
+            raise
+        finally:
+            pool.shutdown(wait=True)
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_signal(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _stop_group(step: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM the process group of ``step``, SIGKILL it if the leader has not exited after ``grace_s``."""
+    try:
+        os.killpg(step.pid, signal.SIGTERM)
+        step.wait(timeout=grace_s)
+    except ProcessLookupError:
+        return
+    except subprocess.TimeoutExpired:
+        pass
+    try:
+        os.killpg(step.pid, signal.SIGKILL)  # what is left of the group: workers that ignore SIGTERM
+    except ProcessLookupError:
+        pass
 
 
 # --- reporting ------------------------------------------------------------------------------

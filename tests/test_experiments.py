@@ -95,6 +95,89 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                                                   "fdp_blockwise-prop_gt_env-state"]
 
 
+
+def test_dp_dit_conditions_in_one_order_whichever_priority_the_runner_is_given(tmp_path, monkeypatch):
+    commands = []
+
+    def record(self, command, log, output):
+        commands.append(command)
+        output.mkdir(parents=True)
+
+    monkeypatch.setattr(Runner, "_run", record)
+    runner = Runner(tmp_path, verbose=False)
+    for seed, priority in enumerate(("env-state>prop", "prop>env-state", "vision>prop")):
+        runner.train_method(Task("adroit", "door"), tmp_path / "data", tmp_path / f"seed{seed}", "dp_dit", priority)
+    orders = [flag for command in commands for flag in command if flag.startswith("--policy.priority=")]
+    assert orders == ["--policy.priority=prop,env-state"] * 2 + ["--policy.priority=prop,vision"]
+
+
+def test_a_failing_unit_does_not_stop_the_others_and_is_raised_once_they_finish(tmp_path):
+    finished = []
+
+    def unit(name: str, fails: bool) -> None:
+        if fails:
+            raise RuntimeError(f"unit {name} failed")
+        time.sleep(0.2)
+        finished.append(name)
+
+    units = [("first", True), ("second", False), ("third", False), ("fourth", False)]
+    with pytest.raises(RuntimeError, match="unit first failed"):
+        Runner(tmp_path, verbose=False).run_parallel(unit, units, jobs=2)
+    assert sorted(finished) == ["fourth", "second", "third"]
+
+
+# A step that starts a worker of its own, as lerobot-train starts data-loading workers.
+STEP_WITH_A_WORKER = """
+import os, pathlib, subprocess, sys, time
+worker = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+pathlib.Path(sys.argv[1]).write_text(f"{os.getpid()} {worker.pid}")
+time.sleep(120)
+"""
+
+RUNNER_OF_THREE_STEPS = """
+import pathlib, sys
+from lerobot_fdp.experiments import Runner
+
+root = pathlib.Path(sys.argv[1])
+runner = Runner(root, verbose=False)
+
+def unit(name):
+    runner._run([sys.executable, "-c", sys.argv[2], str(root / f"{name}.pids")], root / f"{name}.log", root / name)
+
+runner.run_parallel(unit, [("a",), ("b",), ("c",)], jobs=2)
+"""
+
+
+def is_running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"  # a zombie has exited; only its parent has not reaped it
+
+
+def test_sigterm_to_a_runner_stops_its_steps_with_their_workers_and_starts_no_more(tmp_path):
+    import signal
+    import subprocess
+
+    runner = subprocess.Popen([sys.executable, "-c", RUNNER_OF_THREE_STEPS, str(tmp_path), STEP_WITH_A_WORKER])
+    pid_files = [tmp_path / "a.pids", tmp_path / "b.pids"]
+    deadline = time.monotonic() + 180  # a loaded machine imports lerobot slowly
+    while not all(f.exists() and f.read_text() for f in pid_files):
+        assert runner.poll() is None and time.monotonic() < deadline, "the two steps did not start"
+        time.sleep(0.1)
+    pids = [int(pid) for f in pid_files for pid in f.read_text().split()]
+    assert all(map(is_running, pids))
+
+    runner.send_signal(signal.SIGTERM)
+    assert runner.wait(timeout=30) == 128 + signal.SIGTERM
+    deadline = time.monotonic() + 10
+    while any(map(is_running, pids)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert [pid for pid in pids if is_running(pid)] == []  # steps and their workers: none orphaned
+    assert not (tmp_path / "c.log").exists()  # the queued third step never started
+
+
 BENCHMARKS = Path(__file__).parents[1] / "benchmarks"
 
 
