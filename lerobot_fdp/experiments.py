@@ -335,8 +335,8 @@ class Runner:
         finished. SIGTERM or Ctrl-C stops the running steps (no orphaned ``lerobot-train`` keeps a
         core busy) and cancels the units not started yet."""
         pool = ThreadPoolExecutor(max_workers=jobs)
-        previous = None
-        if threading.current_thread() is threading.main_thread():
+        handles_sigterm = threading.current_thread() is threading.main_thread()  # only it may set handlers
+        if handles_sigterm:
             previous = signal.signal(signal.SIGTERM, _exit_on_signal)
         try:
             futures = [pool.submit(unit, *args) for args in units]
@@ -350,7 +350,7 @@ class Runner:
             raise
         finally:
             pool.shutdown(wait=True)
-            if previous is not None:
+            if handles_sigterm:
                 signal.signal(signal.SIGTERM, previous)
 
 
@@ -359,7 +359,8 @@ def _exit_on_signal(signum: int, frame) -> None:
 
 
 def _stop_group(step: subprocess.Popen, grace_s: float = 10.0) -> None:
-    """SIGTERM the process group of ``step``, SIGKILL it if the leader has not exited after ``grace_s``."""
+    """SIGTERM the process group of ``step``, give its leader ``grace_s`` to exit, then SIGKILL what
+    is left of the group (workers that outlive or ignore the SIGTERM)."""
     try:
         os.killpg(step.pid, signal.SIGTERM)
         step.wait(timeout=grace_s)
@@ -368,7 +369,7 @@ def _stop_group(step: subprocess.Popen, grace_s: float = 10.0) -> None:
     except subprocess.TimeoutExpired:
         pass
     try:
-        os.killpg(step.pid, signal.SIGKILL)  # what is left of the group: workers that ignore SIGTERM
+        os.killpg(step.pid, signal.SIGKILL)
     except ProcessLookupError:
         pass
 

@@ -95,7 +95,6 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                                                   "fdp_blockwise-prop_gt_env-state"]
 
 
-
 def test_dp_dit_conditions_in_one_order_whichever_priority_the_runner_is_given(tmp_path, monkeypatch):
     commands = []
 
