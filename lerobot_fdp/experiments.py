@@ -134,8 +134,9 @@ class Runner:
 
     def _record(self, task: Task, episodes: int, seed: int, shift: str, out: Path) -> Path:
         finished = out.parent / f"{out.name}.done"
-        if finished.exists():
+        if finished.exists() and (out / "meta" / "info.json").exists():
             return out
+        finished.unlink(missing_ok=True)  # a marker whose dataset was deleted vouches for nothing
         command = [
             str(BIN / "lerobot-fdp-record"),
             *("--env", task.env, "--task", task.name, "--successes", str(episodes)),

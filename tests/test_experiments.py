@@ -1,6 +1,7 @@
 """The experiment runner's bookkeeping: resuming, shared base runs, aggregation over seeds, the published table."""
 
 import json
+import shutil
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -50,6 +51,23 @@ def test_a_base_run_with_intermediate_checkpoints_but_no_finish_is_trained_again
     assert calls == [run]  # not taken as finished
     runner.train(Task("metaworld", "push-v3"), tmp_path / "data", run, [])
     assert calls == [run]  # finished now (wall_time.json written): not run again
+
+
+def test_demos_whose_folder_was_deleted_are_recorded_again_despite_their_done_marker(tmp_path, monkeypatch):
+    task = Task("adroit", "door")
+    calls = []
+
+    def record(self, command, log, output):
+        calls.append(output)
+        (output / "meta").mkdir(parents=True)
+        (output / "meta" / "info.json").write_text(json.dumps({"total_episodes": 10}))
+
+    monkeypatch.setattr(Runner, "_run", record)
+    runner = Runner(tmp_path, verbose=False)
+    data = runner.record(task, 10, seed=2)
+    assert calls == [data] and runner.record(task, 10, seed=2) == data and calls == [data]  # reused
+    shutil.rmtree(data)  # the .done marker stays behind
+    assert runner.record(task, 10, seed=2) == data and calls == [data, data]  # recorded again
 
 
 def test_every_training_and_evaluation_runs_on_the_budget_device(tmp_path, monkeypatch):
