@@ -14,7 +14,9 @@ Vision task (state + camera only), robustness to shifts and few-shot adaptation 
 Finished steps are skipped, so rerunning the same command resumes. Results accumulate in
 ``<root>/results.json``; ``results.md`` and ``results.png`` are rewritten after every evaluation.
 Several runners may share a root (another seed in another shell): each row is merged into
-``results.json`` under a file lock, so none overwrites another's rows.
+``results.json`` under a file lock, so none overwrites another's rows, and each run folder is
+locked across processes, so two runners never train or evaluate the same unit at once: the
+second waits and reuses what the first wrote.
 Stopping a runner (Ctrl-C, or SIGTERM) stops its running trainings and evaluations with their data
 workers, so none keeps a core busy unrecorded; rerunning resumes after the last finished step.
 ``--jobs 2`` runs two trainings or evaluations at once, each process on one core with in-process data
@@ -177,7 +179,7 @@ def main() -> None:
         for method in args.methods
         for priority in ([""] if method in PRIORITY_FREE else args.priorities)
     ]
-    # Units that share an FDP base wait for it (Runner.train holds a lock per run folder).
+    # Units that share an FDP base wait for it (Runner holds a lock per run folder, across processes).
     runner.run_parallel(run_unit, units, jobs=args.jobs)
     print(markdown_table(summarise(results)))
 

@@ -8,6 +8,7 @@ not run again, so an interrupted benchmark resumes where it stopped.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -18,8 +19,9 @@ import sys
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -126,10 +128,10 @@ class Runner:
     # --- steps ------------------------------------------------------------------------------
 
     def record(self, task: Task, episodes: int, seed: int, shift: str = "none") -> Path:
-        """Record ``episodes`` successful demos once; a thread asking for data another thread is
-        recording waits for it (parallel units share their demos and shifted data)."""
+        """Record ``episodes`` successful demos once; a unit asking for data another unit (or
+        another runner on this root) is recording waits for it and reuses it."""
         out = self.root / task.folder / "data" / f"{episodes}demos-seed{seed}-{shift}"
-        with self._lock_for(out):
+        with self._hold(out):
             return self._record(task, episodes, seed, shift, out)
 
     def _record(self, task: Task, episodes: int, seed: int, shift: str, out: Path) -> Path:
@@ -161,8 +163,9 @@ class Runner:
     def train(
         self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False, steps: int | None = None
     ) -> Path:
-        """Train into ``run`` once; a thread asking for a run another thread is training waits for it."""
-        with self._lock_for(run):
+        """Train into ``run`` once; a unit asking for a run another unit (or another runner on this
+        root) is training waits for it and reuses it."""
+        with self._hold(run):
             return self._train(task, data, run, flags, validated, steps)
 
     def _train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool, steps: int | None) -> Path:
@@ -194,6 +197,11 @@ class Runner:
         return checkpoint
 
     def evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str = "none") -> dict:
+        """Evaluate ``checkpoint`` into ``out`` once and return LeRobot's overall metrics."""
+        with self._hold(out):
+            return self._evaluate(task, checkpoint, out, shift)
+
+    def _evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str) -> dict:
         info = out / "eval_info.json"
         if info.exists():
             return json.loads(info.read_text())["overall"]
@@ -285,8 +293,19 @@ class Runner:
 
     # --- plumbing ---------------------------------------------------------------------------
 
+    @contextmanager
+    def _hold(self, output: Path) -> Iterator[None]:
+        """Hold ``output`` while its step runs, against this runner's other threads and against
+        other runners' processes on the same root (``flock`` on a file beside it); steps writing
+        different folders run in parallel."""
+        with self._lock_for(output):
+            output.parent.mkdir(parents=True, exist_ok=True)
+            with open(output.parent / f".{output.name}.lock", "w") as guard:
+                fcntl.flock(guard, fcntl.LOCK_EX)  # released when the file closes, or the process dies
+                yield
+
     def _lock_for(self, output: Path) -> threading.Lock:
-        """One lock per output folder: steps writing different folders run in parallel."""
+        """One thread lock per output folder: this runner's threads queue here, not on the file."""
         with self._locks_guard:
             return self._locks.setdefault(output, threading.Lock())
 

@@ -113,6 +113,32 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                                                   "fdp_blockwise-prop_gt_env-state"]
 
 
+def test_a_runner_waits_for_a_run_another_runner_process_is_training_and_reuses_it(tmp_path, monkeypatch):
+    import subprocess
+
+    run, held = tmp_path / "seed0" / "base-prop_gt_env-state", tmp_path / "held"
+    other_runner = f"""
+import pathlib, time
+from lerobot_fdp.experiments import Runner
+run = pathlib.Path({str(run)!r})
+with Runner(pathlib.Path({str(tmp_path)!r}), verbose=False)._hold(run):
+    pathlib.Path({str(held)!r}).touch()
+    time.sleep(2.0)  # training
+    run.mkdir(parents=True)
+    (run / "wall_time.json").write_text("{{}}")
+"""
+    other = subprocess.Popen([sys.executable, "-c", other_runner])
+    deadline = time.time() + 120
+    while not held.exists() and other.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert held.exists(), "the other runner never took the run"
+    calls = []
+    monkeypatch.setattr(Runner, "_run", lambda self, command, log, output: calls.append(output))
+    checkpoint = Runner(tmp_path, verbose=False).train(Task("adroit", "door"), tmp_path / "data", run, [])
+    assert calls == []  # it waited for the other process to let go, then found the run finished
+    assert checkpoint == run / "checkpoints" / "last" / "pretrained_model" and other.wait(timeout=60) == 0
+
+
 def test_dp_dit_conditions_in_one_order_whichever_priority_the_runner_is_given(tmp_path, monkeypatch):
     commands = []
 
