@@ -26,11 +26,9 @@ loading: on 2 cores that trains ~1.5x faster than one run with two loader worker
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
 import os
 import threading
-from contextlib import contextmanager
 from pathlib import Path
 
 from lerobot_fdp.experiments import (
@@ -39,6 +37,7 @@ from lerobot_fdp.experiments import (
     Budget,
     Runner,
     Task,
+    file_lock,
     markdown_table,
     plot,
     summarise,
@@ -54,12 +53,9 @@ def row_key(row: dict) -> tuple:
     return tuple(row[name] for name in KEY_FIELDS)
 
 
-@contextmanager
 def root_lock(root: Path):
     """Hold an exclusive lock on ``root`` across processes: runners that share a root take turns."""
-    with open(root / ".results.lock", "w") as guard:
-        fcntl.flock(guard, fcntl.LOCK_EX)
-        yield
+    return file_lock(root / ".results.lock")
 
 
 def merge_row(results_file: Path, row: dict) -> list[dict]:

@@ -115,6 +115,15 @@ class Task:
         return "adroit" if self.env == "adroit" else "fdp_metaworld"
 
 
+@contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` across processes (and threads, each opening it anew);
+    released when the file closes, or when the process dies."""
+    with open(path, "w") as guard:
+        fcntl.flock(guard, fcntl.LOCK_EX)
+        yield
+
+
 @dataclass
 class Runner:
     root: Path
@@ -300,8 +309,7 @@ class Runner:
         different folders run in parallel."""
         with self._lock_for(output):
             output.parent.mkdir(parents=True, exist_ok=True)
-            with open(output.parent / f".{output.name}.lock", "w") as guard:
-                fcntl.flock(guard, fcntl.LOCK_EX)  # released when the file closes, or the process dies
+            with file_lock(output.parent / f".{output.name}.lock"):
                 yield
 
     def _lock_for(self, output: Path) -> threading.Lock:
