@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 from lerobot_fdp.experts import make_expert  # noqa: E402
-from lerobot_fdp.record import SUITES  # noqa: E402
+from lerobot_fdp.scripts.record import SUITES  # noqa: E402
 
 
 def main() -> None:
@@ -50,7 +50,7 @@ def success_rate(args: argparse.Namespace, task: str) -> float:
     n_ok, t0 = 0, time.time()
     for seed in range(args.seed, args.seed + args.episodes):
         env.reset(seed=seed)
-        expert.reset(env, np.random.default_rng([seed, 12345]))  # as lerobot_fdp.record.rollout
+        expert.reset(env, np.random.default_rng([seed, 12345]))  # as lerobot_fdp.scripts.record.rollout
         while True:
             _, _, terminated, truncated, info = env.step(expert.act(env))
             if terminated or truncated:

@@ -24,8 +24,8 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-from lerobot_fdp.configuration_fdp import FDPConfig
-from lerobot_fdp.modeling_fdp import FDPPolicy
+from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
 STATE, ENV, ACTION = 27, 12, 28  # Adroit Door split (paper Table: robot 27, env 12, action 28)
 

@@ -5,6 +5,6 @@ Importing this package registers the ``fdp`` policy config, the project's env ty
 """
 
 from lerobot_fdp import envs, robots, teleoperators  # noqa: F401  (registration side effects)
-from lerobot_fdp.configuration_fdp import FDPConfig
+from lerobot_fdp.policy import FDPConfig
 
 __all__ = ["FDPConfig"]

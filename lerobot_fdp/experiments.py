@@ -25,7 +25,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lerobot_fdp.priority import ALIASES
+from lerobot_fdp.policy.priority import ALIASES
 
 BIN = Path(sys.executable).parent
 ENV = {

@@ -12,7 +12,7 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_fdp.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.configuration_fdp import FDPConfig
 
 STATE_DIM, ENV_DIM, ACTION_DIM, IMAGE_SHAPE = 5, 4, 3, (3, 32, 32)
 FEATURES = {

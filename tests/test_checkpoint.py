@@ -10,9 +10,9 @@ from conftest import ACTION_DIM, random_batch, tiny_config
 from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
-from lerobot_fdp.checkpoints import load_normalizer_stats
-from lerobot_fdp.modeling_fdp import FDPPolicy
-from lerobot_fdp.processor_fdp import make_fdp_pre_post_processors
+from lerobot_fdp.policy.base_checkpoint import load_normalizer_stats
+from lerobot_fdp.policy.modeling_fdp import FDPPolicy
+from lerobot_fdp.policy.processor_fdp import make_fdp_pre_post_processors
 
 OBS_KEYS = ("observation.state", "observation.environment_state", "observation.images.top")
 

@@ -13,8 +13,8 @@ import pytest
 import torch
 from conftest import TINY_FLAGS, write_dataset
 
-from lerobot_fdp.checkpoints import load_normalizer_stats
-from lerobot_fdp.modeling_fdp import FDPPolicy
+from lerobot_fdp.policy.base_checkpoint import load_normalizer_stats
+from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}

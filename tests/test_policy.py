@@ -6,8 +6,8 @@ import pytest
 import torch
 from conftest import ACTION_DIM, random_batch, tiny_config
 
-from lerobot_fdp.modeling_fdp import FDPPolicy
-from lerobot_fdp.selection import validation_draws
+from lerobot_fdp.policy.modeling_fdp import FDPPolicy
+from lerobot_fdp.policy.validation import validation_draws
 
 OBS_KEYS = ("observation.state", "observation.environment_state", "observation.images.top")
 
@@ -298,8 +298,8 @@ def test_paper_sized_parameter_counts():
     (two 96x96 cameras, 3 observation steps, 15-step chunks)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    from lerobot_fdp.configuration_fdp import FDPConfig
-    from lerobot_fdp.residual import BlockwiseResidual
+    from lerobot_fdp.policy.configuration_fdp import FDPConfig
+    from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
 
     features = {
         "observation.state": PolicyFeature(FeatureType.STATE, (9,)),

@@ -2,7 +2,7 @@
 
 import pytest
 
-from lerobot_fdp.priority import parse_priority
+from lerobot_fdp.policy.priority import parse_priority
 
 KEYS = [
     "observation.state",

@@ -8,7 +8,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import pytest
 import torch
 
-from lerobot_fdp.record import main
+from lerobot_fdp.scripts.record import main
 
 
 def test_record_metaworld_dataset_loads(tmp_path):

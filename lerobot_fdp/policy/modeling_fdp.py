@@ -19,12 +19,12 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
-from lerobot_fdp.checkpoints import load_fdp_config, load_state_dict
-from lerobot_fdp.configuration_fdp import FDPConfig
-from lerobot_fdp.denoiser import ConditionalDiT
-from lerobot_fdp.hub import build_model_card
-from lerobot_fdp.residual import BlockwiseResidual
-from lerobot_fdp.selection import ValidationLoss, validation_draws, write_validation_loss
+from lerobot_fdp.policy.base_checkpoint import load_fdp_config, load_state_dict
+from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.nn.conditional_dit import ConditionalDiT
+from lerobot_fdp.policy.model_card import build_model_card
+from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
+from lerobot_fdp.policy.validation import ValidationLoss, validation_draws, write_validation_loss
 
 
 class FDPPolicy(PreTrainedPolicy):

@@ -9,8 +9,8 @@ import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
 from lerobot.utils.constants import ACTION
 
-from lerobot_fdp.checkpoints import load_fdp_config, load_normalizer_stats
-from lerobot_fdp.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.base_checkpoint import load_fdp_config, load_normalizer_stats
+from lerobot_fdp.policy.configuration_fdp import FDPConfig
 
 
 def make_fdp_pre_post_processors(

@@ -34,7 +34,7 @@ def load_fdp_config(path_or_repo: str):
     """The ``FDPConfig`` saved in a checkpoint; raises if the checkpoint is not an FDP policy."""
     from lerobot.configs import PreTrainedConfig
 
-    from lerobot_fdp.configuration_fdp import FDPConfig
+    from lerobot_fdp.policy.configuration_fdp import FDPConfig
 
     directory = resolve_checkpoint_dir(path_or_repo)
     config = PreTrainedConfig.from_pretrained(directory)

@@ -11,8 +11,8 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from torch import Tensor, nn
 
-from lerobot_fdp.dit import DiTBlock, TimestepEncoder
-from lerobot_fdp.encoders import module_key
+from lerobot_fdp.nn.dit import DiTBlock, TimestepEncoder
+from lerobot_fdp.nn.encoders import module_key
 
 
 class ObservationTokenizer(nn.Module):

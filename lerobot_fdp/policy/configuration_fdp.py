@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, fields
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
-from lerobot_fdp.priority import ModalityPriority, parse_priority
+from lerobot_fdp.policy.priority import ModalityPriority, parse_priority
 
 PHASES = ("base", "residual", "cfg")
 COMPOSITIONS = ("blockwise", "output", "poco")
@@ -144,7 +144,7 @@ class FDPConfig(PreTrainedConfig):
             raise ValueError("phase=residual needs --policy.base_path=<base checkpoint dir or hub id>.")
         if self.phase == "residual" and self.base_path and not self._base_embedded:
             if self.base_selection == "validation":
-                from lerobot_fdp.selection import best_checkpoint
+                from lerobot_fdp.policy.validation import best_checkpoint
 
                 self.base_path, self.base_selection = str(best_checkpoint(self.base_path)), "last"
             self._adopt_base_architecture()
@@ -223,7 +223,7 @@ class FDPConfig(PreTrainedConfig):
 
     def _adopt_base_architecture(self) -> None:
         """Copy the base-defining fields from the base checkpoint's config."""
-        from lerobot_fdp.checkpoints import load_fdp_config
+        from lerobot_fdp.policy.base_checkpoint import load_fdp_config
 
         base = load_fdp_config(self.base_path)
         defaults = {f.name: f.default for f in fields(FDPConfig) if f.name in BASE_DEFINED_FIELDS}

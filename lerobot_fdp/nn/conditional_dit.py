@@ -5,8 +5,8 @@ from __future__ import annotations
 from lerobot.configs.types import PolicyFeature
 from torch import Tensor, nn
 
-from lerobot_fdp.dit import ActionDiT
-from lerobot_fdp.encoders import ObservationEncoder
+from lerobot_fdp.nn.dit import ActionDiT
+from lerobot_fdp.nn.encoders import ObservationEncoder
 
 
 class ConditionalDiT(nn.Module):
