@@ -13,7 +13,7 @@ from lerobot.envs.factory import make_env
 from lerobot.envs.utils import preprocess_observation
 
 from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv
-from lerobot_fdp.envs.specs import METAWORLD_TASKS
+from lerobot_fdp.envs.specs import METAWORLD_DIMS, METAWORLD_TASKS
 from lerobot_fdp.experts.metaworld_experts import policy_class_name
 
 
@@ -29,7 +29,9 @@ def test_task_list_is_metaworlds_and_every_task_has_an_expert():
 def test_modalities_and_success():
     env = MetaworldFDPEnv("reach-v3", cameras=("corner2",), image_height=64, image_width=64)
     obs, _ = env.reset(seed=0)
-    assert obs["agent_pos"].shape == (4,) and obs["environment_state"].shape == (17,)
+    n_robot, n_env, n_act = METAWORLD_DIMS
+    assert obs["agent_pos"].shape == (n_robot,) and obs["environment_state"].shape == (n_env,)
+    assert env.action_space.shape == (n_act,)
     np.testing.assert_allclose(obs["agent_pos"], env.raw_obs[:4])
     np.testing.assert_allclose(obs["environment_state"][-3:], env.raw_obs[36:39])
     assert obs["pixels"]["corner2"].shape == (64, 64, 3)
@@ -56,7 +58,7 @@ def test_lerobot_make_env():
     cfg = EnvConfig.get_choice_class("fdp_metaworld")(task="push-v3", cameras="topview", image_size=32)
     vec = make_env(cfg, n_envs=1)["fdp_metaworld"][0]
     batch = preprocess_observation(vec.reset(seed=[1000])[0])
-    assert batch["observation.environment_state"].shape == (1, 17)
+    assert batch["observation.environment_state"].shape == (1, METAWORLD_DIMS[1])
     assert batch["observation.images.topview"].shape == (1, 3, 32, 32)
     vec.close()
 

@@ -11,7 +11,7 @@ from lerobot_fdp.experts import make_expert
 
 
 def test_adroit_relocate_expert_succeeds():
-    env = AdroitFDPEnv("relocate")  # 475 steps, ends on success (as the recorder)
+    env = AdroitFDPEnv("relocate")  # the paper's episode length, ends on success (as the recorder)
     expert = make_expert("adroit", "relocate")
     successes = []
     for seed in range(4):

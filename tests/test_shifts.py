@@ -9,6 +9,7 @@ import pytest
 
 from lerobot_fdp.envs.adroit import AdroitFDPEnv
 from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv
+from lerobot_fdp.envs.rendering import FastCameraRenderer
 
 
 def _rollout(env, steps, seed=5):
@@ -51,9 +52,35 @@ def test_occlusion_is_intermittent(baseline):
     env.close()
 
 
-def test_none_shift_is_identity(baseline):
-    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, terminate_on_success=False)
-    np.testing.assert_array_equal(_rollout(env, 40)[0], baseline[0])
+@pytest.mark.parametrize(
+    "make_env",
+    [lambda: AdroitFDPEnv("door", cameras=("front",), image_height=32, image_width=32, render_size=32),
+     lambda: MetaworldFDPEnv("push-v3", cameras=("corner2",), image_height=32, image_width=32, render_size=32)],
+    ids=["adroit", "metaworld"],
+)
+def test_none_shift_is_identity(make_env):
+    """``shift="none"`` frames (observations and ``render()``) equal frames rendered with no shift at all:
+    a bare ``FastCameraRenderer`` on the same model and data, with no scene hook and no image edit."""
+    env = make_env()
+    assert env.shift.name == "none"
+    cam = env.cameras[0]
+    bare = FastCameraRenderer(env.model, 32, 32, {cam: env.camera_specs[cam]})
+    bare_video = FastCameraRenderer(env.model, 32, 32, {env.render_camera: env.camera_specs[env.render_camera]})
+
+    def unshifted(renderer, camera):
+        return env._upright(renderer.render(env.data, camera), camera)  # the suite's flip, not a shift
+
+    obs, _ = env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    for t in range(4):
+        if t:
+            obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        image = obs["pixels"][cam]
+        assert image.std() > 5  # a real frame, not a blank one
+        np.testing.assert_array_equal(image, unshifted(bare, cam))
+        np.testing.assert_array_equal(env.render(), unshifted(bare_video, env.render_camera))
+    bare.close()
+    bare_video.close()
     env.close()
 
 

@@ -12,7 +12,15 @@ SHIFTS = ("none", "color", "distractor", "occlusion")
 
 # Paper, appendix table "Environment specifications": Env. Obs. Dim. / Rob. Obs. Dim. / Action Dim.
 ADROIT_DIMS = {"door": (27, 12, 28), "hammer": (33, 13, 26), "pen": (24, 21, 24), "relocate": (30, 9, 30)}
-ADROIT_CAMERA_NAMES = ("top", "front", "wide", "corner")
+# Adroit cameras: a camera of the MJCF model (its name) or a free viewpoint (``rendering.FreeCamera``'s
+# fields), so that new viewpoints never change the model.
+ADROIT_CAMERAS = {
+    "top": {"lookat": (0.0, 0.05, 0.15), "distance": 1.15, "azimuth": 90.0, "elevation": -89.0},
+    "front": "fixed",  # the model's 45-degree front camera
+    "wide": "vil_camera",  # the same direction, further back
+    "corner": {"lookat": (0.0, 0.0, 0.2), "distance": 1.2, "azimuth": 45.0, "elevation": -30.0},
+}
+ADROIT_CAMERA_NAMES = tuple(ADROIT_CAMERAS)
 ADROIT_MAX_EPISODE_STEPS = 475  # the paper's "Max. Len." (gymnasium-robotics registers 200)
 ADROIT_FPS = 100  # 5 physics steps of 2 ms
 
