@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ from conftest import ACTION_DIM, random_batch, tiny_config
 from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
+from lerobot_fdp.policy import FDPConfig
 from lerobot_fdp.policy.base_checkpoint import load_normalizer_stats
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.processor_fdp import make_fdp_pre_post_processors
@@ -91,12 +93,54 @@ def test_base_checkpoint_whose_features_do_not_match_is_rejected(tmp_path):
         FDPPolicy(wider)
 
 
-def test_residual_architecture_flags_come_from_the_base(tmp_path):
-    FDPPolicy(tiny_config(n_layers=3)).save_pretrained(tmp_path / "base")
-    config = tiny_config(phase="residual", base_path=str(tmp_path / "base"), n_layers=12)
-    assert config.n_layers == 3  # n_layers=12 is the default: taken from the base
-    with pytest.raises(ValueError, match="n_layers=4 conflicts"):
-        tiny_config(phase="residual", base_path=str(tmp_path / "base"), n_layers=4)
+def test_residual_takes_unset_architecture_fields_from_the_base_and_rejects_explicit_ones(tmp_path):
+    like_the_base = dict(n_layers=3, horizon=12, crop_shape=(28, 28))
+    FDPPolicy(tiny_config(**like_the_base)).save_pretrained(tmp_path / "base")
+    config = FDPConfig(
+        input_features=tiny_config().input_features,
+        output_features=tiny_config().output_features,
+        phase="residual",
+        base_path=str(tmp_path / "base"),
+    )
+    assert config.n_layers is None and config.horizon is None  # parsing reads no file
+    assert config.action_delta_indices == list(range(-1, 11))  # the dataset window is the base's
+    assert (config.n_layers, config.dim_model, config.horizon, config.crop_shape) == (3, 32, 12, (28, 28))
+    policy = FDPPolicy(config)
+    assert len(policy.base.dit.blocks) == len(policy.residual.blocks) == 3
+    FDPPolicy(tiny_config(phase="residual", base_path=str(tmp_path / "base"), **like_the_base))  # agreeing flags
+    for flag, value in (("n_layers", 12), ("n_layers", 4), ("horizon", 16), ("crop_shape", (24, 24))):
+        explicit = tiny_config(phase="residual", base_path=str(tmp_path / "base"), **{**like_the_base, flag: value})
+        with pytest.raises(ValueError, match=rf"--policy\.{flag}=.*conflicts with the base checkpoint"):
+            FDPPolicy(explicit)  # 12 and 16 are the paper's defaults: still an explicit flag
+
+
+def test_parsing_a_residual_config_does_no_io(tmp_path):
+    config = tiny_config(phase="residual", base_path=str(tmp_path / "missing"))
+    assert config.base_path == str(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="--policy.base_path=.*missing"):
+        config.observation_delta_indices
+
+
+def test_a_base_whose_prioritised_features_come_in_another_order_is_rejected(tmp_path):
+    FDPPolicy(tiny_config(priority="prop,env-state>vision")).save_pretrained(tmp_path / "base")
+    with pytest.raises(ValueError, match=r"orders the base's features as \['observation.environment_state', "
+                                         r"'observation.state'\].*write them in the base's order"):
+        FDPPolicy(tiny_config(priority="env-state,prop>vision", phase="residual", base_path=str(tmp_path / "base")))
+    FDPPolicy(tiny_config(priority="prop,env-state>vision", phase="residual", base_path=str(tmp_path / "base")))
+
+
+def test_a_checkpoint_saved_before_the_layout_change_loads_and_samples_bit_exactly():
+    """tests/data/legacy_v0_1: a block-wise FDP checkpoint written by lerobot-fdp 0.1.0 at commit
+    1c0a99b (flat modules, architecture defaults as plain values), with an action chunk it sampled
+    (on 2 threads: other thread counts may round matmuls differently, hence the 1e-5 tolerance)."""
+    directory = Path(__file__).parent / "data" / "legacy_v0_1"
+    policy = FDPPolicy.from_pretrained(directory)
+    assert set(load_file(directory / "model.safetensors")) == set(policy.state_dict())  # every key, no more
+    expected = load_file(directory / "expected.safetensors")
+    observations = {key: value for key, value in expected.items() if key.startswith("observation.")}
+    assert policy.config.phase == "residual" and policy.config.base_source == "legacy_base"
+    chunk = policy.predict_action_chunk(observations, noise=expected["noise"])
+    torch.testing.assert_close(chunk, expected["chunk"], rtol=0, atol=1e-5)
 
 
 def _stats(offset: float) -> dict:

@@ -16,6 +16,8 @@ from conftest import TINY_FLAGS, write_dataset
 from lerobot_fdp.policy.base_checkpoint import load_normalizer_stats
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
+pytestmark = pytest.mark.slow  # every test here runs LeRobot's CLIs as subprocesses
+
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
 

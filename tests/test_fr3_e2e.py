@@ -19,8 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from lerobot_fdp.robots.fr3.fr3 import JOINT_KEYS
+
+pytestmark = pytest.mark.slow  # every test here runs LeRobot's CLIs as subprocesses
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]

@@ -11,7 +11,14 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from torch import Tensor, nn
 
-from lerobot_fdp.nn.dit import DiTBlock, TimestepEncoder
+from lerobot_fdp.nn.dit import (
+    DiTBlock,
+    TimestepEncoder,
+    init_dit_blocks_,
+    init_linear_,
+    init_timestep_encoder_,
+    zero_module,
+)
 from lerobot_fdp.nn.encoders import module_key
 
 
@@ -36,14 +43,13 @@ class ObservationTokenizer(nn.Module):
                 self.embed[module_key(key)] = nn.Linear(feature.shape[0], dim)
         self.num_tokens = n_obs_steps * len(self.keys)
         self.pos_embed = nn.Parameter(torch.empty(1, self.num_tokens, dim))
-        nn.init.normal_(self.pos_embed, std=0.02)
 
     def forward(self, observations: dict[str, Tensor]) -> Tensor:
         tokens = []
         for key in self.keys:
-            x = observations[key]
+            x = observations[key]  # (B, T, C, h, w) or (B, T, d)
             batch, steps = x.shape[:2]
-            token = self.embed[module_key(key)](x.flatten(0, 1)).reshape(batch, steps, -1)
+            token = self.embed[module_key(key)](x.flatten(0, 1)).reshape(batch, steps, -1)  # (B, T, D)
             tokens.append(token)
         return torch.stack(tokens, dim=2).flatten(1, 2) + self.pos_embed  # (B, T, K, D) -> (B, T*K, D)
 
@@ -53,12 +59,10 @@ class ZeroConv(nn.Module):
 
     def __init__(self, num_tokens: int, horizon: int, dim: int):
         super().__init__()
-        self.conv = nn.Conv1d(num_tokens, horizon, kernel_size=1)
-        nn.init.zeros_(self.conv.weight)
-        nn.init.zeros_(self.conv.bias)
+        self.conv = zero_module(nn.Conv1d(num_tokens, horizon, kernel_size=1))
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.conv(x)
+        return self.conv(x)  # tokens as channels: (B, S, D) -> (B, H, D)
 
 
 class ZeroLinear(nn.Module):
@@ -67,12 +71,10 @@ class ZeroLinear(nn.Module):
     def __init__(self, num_tokens: int, horizon: int, dim: int):
         super().__init__()
         self.horizon = horizon
-        self.linear = nn.Linear(num_tokens * dim, horizon * dim)
-        nn.init.zeros_(self.linear.weight)
-        nn.init.zeros_(self.linear.bias)
+        self.linear = zero_module(nn.Linear(num_tokens * dim, horizon * dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.linear(x.flatten(1)).unflatten(1, (self.horizon, -1))
+        return self.linear(x.flatten(1)).unflatten(1, (self.horizon, -1))  # (B, S*D) -> (B, H*D) -> (B, H, D)
 
 
 ZERO_LAYERS = {"conv": ZeroConv, "linear": ZeroLinear}
@@ -108,15 +110,30 @@ class BlockwiseResidual(nn.Module):
         self.zero_layers = nn.ModuleList(
             zero_cls(self.tokenizer.num_tokens, horizon, dim) for _ in range(n_layers)
         )
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """Every layer's init: DiT's recipe for the tokenizer (patch embedding as a linear map),
+        the embeddings and the blocks; zero layers (``zero_module``), so that an untrained residual
+        leaves the base's prediction unchanged."""
+        for embed in self.tokenizer.embed.values():
+            init_linear_(embed)
+        nn.init.normal_(self.tokenizer.pos_embed, std=0.02)
+        init_timestep_encoder_(self.time_embed)
+        init_linear_(self.action_embed)
+        init_dit_blocks_(self.blocks)
+        for zero_layer in self.zero_layers:
+            zero_module(zero_layer)
 
     def encode(self, observations: dict[str, Tensor]) -> Tensor:
+        """Observation tokens, once per action chunk. {key: (B, T, ...)} -> (B, S, D)."""
         return self.tokenizer(observations)
 
     def forward(self, x: Tensor, timesteps: Tensor, tokens: Tensor) -> list[Tensor]:
-        c = self.time_embed(timesteps) + self.action_embed(x.flatten(1))
+        c = self.time_embed(timesteps) + self.action_embed(x.flatten(1))  # (B, D) from (B,) and (B, H*A)
         residuals = []
-        h = tokens
+        h = tokens  # (B, S, D)
         for block, zero_layer in zip(self.blocks, self.zero_layers, strict=True):
-            h = block(h, c)
-            residuals.append(zero_layer(h))
+            h = block(h, c)  # (B, S, D)
+            residuals.append(zero_layer(h))  # (B, H, D)
         return residuals

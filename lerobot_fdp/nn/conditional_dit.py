@@ -1,4 +1,8 @@
-"""A DiT noise predictor conditioned on a set of observation features (DP-DiT, FDP's base)."""
+"""A DiT noise predictor conditioned on a set of observation features (DP-DiT, FDP's base, the
+output composition's residual, PoCo's second model).
+
+Its parts initialise themselves (``ObservationEncoder.initialize_weights``, ``ActionDiT.initialize_weights``).
+"""
 
 from __future__ import annotations
 
@@ -38,9 +42,10 @@ class ConditionalDiT(nn.Module):
         )
 
     def encode(self, observations: dict[str, Tensor], drop: dict[str, Tensor] | None = None) -> Tensor:
+        """{key: (B, T, ...)} -> (B, C) -> (B, D)."""
         return self.dit.embed_condition(self.encoder(observations, drop))
 
     def forward(
         self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
     ) -> Tensor:
-        return self.dit(x, timesteps, cond, block_residuals)
+        return self.dit(x, timesteps, cond, block_residuals)  # (B, H, A)

@@ -1,6 +1,10 @@
 """DiT building blocks with AdaLN-Zero conditioning (Peebles & Xie, 2023), for 1-D token sequences.
 
-Shapes: ``B`` batch, ``S`` tokens, ``D`` model width, ``H`` action horizon, ``A`` action dim.
+Shapes: ``B`` batch, ``S`` tokens, ``D`` model width, ``H`` action horizon, ``A`` action dim,
+``C`` observation-encoding width.
+
+The blocks hold no initialisation of their own: each network that owns blocks (``ActionDiT`` here,
+``BlockwiseResidual``) sets every layer's init in one ``initialize_weights`` method, as DiT does.
 """
 
 from __future__ import annotations
@@ -9,6 +13,37 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import Tensor, nn
+
+
+def zero_module(module: nn.Module) -> nn.Module:
+    """Set every parameter of ``module`` to zero and return it (ControlNet's zero layers, AdaLN-Zero)."""
+    for parameter in module.parameters():
+        nn.init.zeros_(parameter)
+    return module
+
+
+def init_linear_(layer: nn.Linear | nn.Conv1d | nn.Conv2d) -> None:
+    """DiT's init for a dense map: Xavier-uniform weight (a conv as the linear map of its flattened
+    input), zero bias."""
+    nn.init.xavier_uniform_(layer.weight.view(layer.weight.shape[0], -1))
+    if layer.bias is not None:
+        nn.init.zeros_(layer.bias)
+
+
+def init_dit_blocks_(blocks: nn.ModuleList) -> None:
+    """DiT's init for a stack of ``DiTBlock``: Xavier attention and MLP, zero AdaLN modulation (so a
+    fresh block is the identity)."""
+    for block in blocks:
+        for layer in (block.attn.qkv, block.attn.proj, block.mlp[0], block.mlp[-1]):
+            init_linear_(layer)
+        zero_module(block.modulation[-1])
+
+
+def init_timestep_encoder_(encoder: TimestepEncoder) -> None:
+    """DiT's init for the timestep MLP: normal(0, 0.02) weights, zero biases."""
+    for layer in (encoder.mlp.linear_1, encoder.mlp.linear_2):
+        nn.init.normal_(layer.weight, std=0.02)
+        nn.init.zeros_(layer.bias)
 
 
 def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
@@ -25,8 +60,8 @@ class TimestepEncoder(nn.Module):
         self.mlp = TimestepEmbedding(dim, dim)
 
     def forward(self, timesteps: Tensor) -> Tensor:
-        features = self.sinusoid(timesteps)
-        return self.mlp(features.to(self.mlp.linear_1.weight.dtype))
+        features = self.sinusoid(timesteps)  # (B, D), float32
+        return self.mlp(features.to(self.mlp.linear_1.weight.dtype))  # (B, D)
 
 
 class SelfAttention(nn.Module):
@@ -40,16 +75,13 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        q, k, v = self.qkv(x).unflatten(-1, (3, self.n_heads, -1)).permute(2, 0, 3, 1, 4)  # 3 x (B, h, S, d)
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.proj(out.transpose(1, 2).flatten(2))
+        q, k, v = self.qkv(x).unflatten(-1, (3, self.n_heads, -1)).permute(2, 0, 3, 1, 4)  # 3 x (B, h, S, D/h)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)  # (B, h, S, D/h)
+        return self.proj(out.transpose(1, 2).flatten(2))  # (B, S, D)
 
 
 class DiTBlock(nn.Module):
-    """Self-attention + MLP, both modulated and gated by the conditioning. (B, S, D), (B, D) -> (B, S, D).
-
-    The modulation layer starts at zero, so a fresh block is the identity (AdaLN-Zero).
-    """
+    """Self-attention + MLP, both modulated and gated by the conditioning. (B, S, D), (B, D) -> (B, S, D)."""
 
     def __init__(self, dim: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
         super().__init__()
@@ -61,42 +93,27 @@ class DiTBlock(nn.Module):
             nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(hidden, dim)
         )
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
-        self.reset_parameters()
-
-    def reset_parameters(self) -> None:
-        for module in (*self.mlp, self.attn.qkv, self.attn.proj):
-            if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
-                nn.init.zeros_(module.bias)
-        nn.init.zeros_(self.modulation[-1].weight)
-        nn.init.zeros_(self.modulation[-1].bias)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = self.modulation(c).chunk(6, dim=-1)
-        h = modulate(self.norm1(x), shift_attn, scale_attn)
-        x = x + gate_attn.unsqueeze(1) * self.attn(h)
-        h = modulate(self.norm2(x), shift_mlp, scale_mlp)
-        return x + gate_mlp.unsqueeze(1) * self.mlp(h)
+        shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = self.modulation(c).chunk(6, dim=-1)  # 6 x (B, D)
+        h = modulate(self.norm1(x), shift_attn, scale_attn)  # (B, S, D)
+        x = x + gate_attn.unsqueeze(1) * self.attn(h)  # (B, S, D)
+        h = modulate(self.norm2(x), shift_mlp, scale_mlp)  # (B, S, D)
+        return x + gate_mlp.unsqueeze(1) * self.mlp(h)  # (B, S, D)
 
 
 class FinalLayer(nn.Module):
     """Modulated LayerNorm then a projection to the output width. (B, S, D), (B, D) -> (B, S, out)."""
 
-    def __init__(self, dim: int, out_dim: int, init: str = "gaussian"):
+    def __init__(self, dim: int, out_dim: int):
         super().__init__()
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
         self.linear = nn.Linear(dim, out_dim)
-        for layer in (self.modulation[-1], self.linear):
-            if init == "gaussian":  # the paper's choice: slightly better than DiT's zeros
-                nn.init.normal_(layer.weight, std=0.02)
-            else:
-                nn.init.zeros_(layer.weight)
-            nn.init.zeros_(layer.bias)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        shift, scale = self.modulation(c).chunk(2, dim=-1)
-        return self.linear(modulate(self.norm(x), shift, scale))
+        shift, scale = self.modulation(c).chunk(2, dim=-1)  # 2 x (B, D)
+        return self.linear(modulate(self.norm(x), shift, scale))  # (B, S, out)
 
 
 class ActionDiT(nn.Module):
@@ -126,10 +143,22 @@ class ActionDiT(nn.Module):
         self.time_embed = TimestepEncoder(dim)
         self.cond_embed = nn.Linear(cond_dim, dim)
         self.blocks = nn.ModuleList(DiTBlock(dim, n_heads, mlp_ratio, dropout) for _ in range(n_layers))
-        self.final = FinalLayer(dim, action_dim, init=final_layer_init)
+        self.final = FinalLayer(dim, action_dim)
+        self.initialize_weights(final_layer_init)
+
+    def initialize_weights(self, final_layer_init: str) -> None:
+        """Every layer's init (DiT's recipe; the final layer as ``final_layer_init`` says)."""
+        init_linear_(self.action_embed)
+        init_linear_(self.cond_embed)
         nn.init.normal_(self.pos_embed, std=0.02)
-        nn.init.xavier_uniform_(self.action_embed.weight)
-        nn.init.zeros_(self.action_embed.bias)
+        init_timestep_encoder_(self.time_embed)
+        init_dit_blocks_(self.blocks)
+        for layer in (self.final.modulation[-1], self.final.linear):
+            if final_layer_init == "gaussian":  # the paper's choice: slightly better than DiT's zeros
+                nn.init.normal_(layer.weight, std=0.02)
+                nn.init.zeros_(layer.bias)
+            else:
+                zero_module(layer)
 
     def embed_condition(self, observations: Tensor) -> Tensor:
         """Observation encoding (B, C) -> its share of the AdaLN conditioning (B, D)."""
@@ -138,10 +167,10 @@ class ActionDiT(nn.Module):
     def forward(
         self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
     ) -> Tensor:
-        c = self.time_embed(timesteps) + cond
-        h = self.action_embed(x) + self.pos_embed
+        c = self.time_embed(timesteps) + cond  # (B, D)
+        h = self.action_embed(x) + self.pos_embed  # (B, H, D)
         for index, block in enumerate(self.blocks):
-            h = block(h, c)
+            h = block(h, c)  # (B, H, D)
             if block_residuals is not None:
-                h = h + block_residuals[index]
-        return self.final(h, c)
+                h = h + block_residuals[index]  # (B, H, D)
+        return self.final(h, c)  # (B, H, A)

@@ -28,8 +28,17 @@ class ResNet18Encoder(nn.Module):
         backbone.fc = nn.Identity()
         self.backbone = backbone
 
+    def initialize_weights(self) -> None:
+        """torchvision's ResNet init, stated: Kaiming-normal convs (fan-out, ReLU), unit GroupNorms."""
+        for module in self.backbone.modules():
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(module, nn.GroupNorm):
+                nn.init.ones_(module.weight)
+                nn.init.zeros_(module.bias)
+
     def forward(self, images: Tensor) -> Tensor:
-        return self.backbone(images)
+        return self.backbone(images)  # (N, 3, h, w) -> (N, 512)
 
 
 class VectorEncoder(nn.Module):
@@ -40,8 +49,13 @@ class VectorEncoder(nn.Module):
         self.out_dim = out_dim
         self.mlp = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.Mish(), nn.Linear(hidden_dim, out_dim))
 
+    def initialize_weights(self) -> None:
+        """PyTorch's default ``nn.Linear`` init, stated: Kaiming-uniform weights, fan-in uniform biases."""
+        for layer in (self.mlp[0], self.mlp[-1]):
+            layer.reset_parameters()
+
     def forward(self, x: Tensor) -> Tensor:
-        return self.mlp(x)
+        return self.mlp(x)  # (N, d) -> (N, e)
 
 
 class ObservationEncoder(nn.Module):
@@ -73,15 +87,23 @@ class ObservationEncoder(nn.Module):
             {module_key(k): nn.Parameter(torch.zeros(self.encoders[module_key(k)].out_dim)) for k in droppable}
         )
         self.out_dim = n_obs_steps * sum(encoder.out_dim for encoder in self.encoders.values())
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """Every encoder's init (see each encoder's ``initialize_weights``); null embeddings start at zero."""
+        for encoder in self.encoders.values():
+            encoder.initialize_weights()
+        for null in self.null_embeddings.values():
+            nn.init.zeros_(null)
 
     def forward(self, observations: dict[str, Tensor], drop: dict[str, Tensor] | None = None) -> Tensor:
         encodings = []
         for key in self.keys:
-            x = observations[key]
+            x = observations[key]  # (B, T, C, h, w) or (B, T, d)
             batch, steps = x.shape[:2]
-            encoding = self.encoders[module_key(key)](x.flatten(0, 1)).unflatten(0, (batch, steps))
+            encoding = self.encoders[module_key(key)](x.flatten(0, 1)).unflatten(0, (batch, steps))  # (B, T, E_key)
             if drop is not None and key in drop:
-                null = self.null_embeddings[module_key(key)].expand_as(encoding)
-                encoding = torch.where(drop[key][:, None, None], null, encoding)
+                null = self.null_embeddings[module_key(key)].expand_as(encoding)  # (B, T, E_key)
+                encoding = torch.where(drop[key][:, None, None], null, encoding)  # (B, T, E_key)
             encodings.append(encoding)
-        return torch.cat(encodings, dim=-1).flatten(1)
+        return torch.cat(encodings, dim=-1).flatten(1)  # (B, T, E) -> (B, T * E)

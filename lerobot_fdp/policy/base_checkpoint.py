@@ -1,21 +1,66 @@
-"""Reading a base checkpoint: its folder, config, weights and normalisation statistics."""
+"""The residual phase over a base checkpoint, in one place.
+
+A residual-phase ``FDPConfig`` names its base with ``base_path``. This module
+
+1. resolves it to a checkpoint folder (``BaseCheckpoint.resolve``): a ``pretrained_model`` folder
+   or the folder above it (``out/checkpoints/last``), a ``lerobot-train`` run folder whose
+   checkpoint with the lowest held-out loss is taken (``base_selection=validation``), or a hub id;
+2. adopts the base's architecture into the config, refusing explicit values that disagree
+   (``adopt_architecture``, run when the dataset window or the policy is first built);
+3. checks the run's features against the base's: the same keys, shapes and order (the encoders
+   concatenate features in priority order, so another order would scramble the conditioning);
+4. loads the weights: the base, to freeze it; or base and residual of a residual checkpoint, whose
+   residual is then fine-tuned (few-shot adaptation) (``load_base``);
+5. pins the base's normalisation statistics in the processors (``pinned_base_stats``).
+
+It reads the saved config through LeRobot's config registry and never imports the config module,
+which imports it.
+"""
 
 from __future__ import annotations
 
+import functools
+import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from huggingface_hub import snapshot_download
+from lerobot.configs import PreTrainedConfig
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
-from lerobot.utils.constants import POLICY_PREPROCESSOR_DEFAULT_NAME
+from lerobot.utils.constants import ACTION, POLICY_PREPROCESSOR_DEFAULT_NAME
 from safetensors.torch import load_file
+
+from lerobot_fdp.policy.validation import best_checkpoint
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+PREPROCESSOR_CONFIG = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
+
+# The fields that define the frozen base network; a residual phase takes them from the base.
+BASE_DEFINED_FIELDS = (
+    "n_obs_steps",
+    "horizon",
+    "dim_model",
+    "n_layers",
+    "n_heads",
+    "mlp_ratio",
+    "dropout",
+    "final_layer_init",
+    "lowdim_hidden_dim",
+    "lowdim_embed_dim",
+    "crop_shape",
+    "num_train_timesteps",
+    "beta_schedule",
+    "beta_start",
+    "beta_end",
+    "clip_sample",
+    "clip_sample_range",
+)
 
 
 def resolve_checkpoint_dir(path_or_repo: str, marker: str = CONFIG_NAME) -> Path:
-    """The folder holding ``marker`` for a local checkpoint dir (``out/checkpoints/last`` or its
+    """The folder holding ``marker`` for a local checkpoint folder (``out/checkpoints/last`` or its
     ``pretrained_model``) or a hub repo id (downloaded to the cache)."""
     path = Path(path_or_repo).expanduser()
     if path.is_dir():
@@ -23,36 +68,144 @@ def resolve_checkpoint_dir(path_or_repo: str, marker: str = CONFIG_NAME) -> Path
             if (candidate / marker).is_file():
                 return candidate
         raise FileNotFoundError(
-            f"base_path '{path_or_repo}' holds no {marker} (looked in it and in its pretrained_model/)."
+            f"--policy.base_path='{path_or_repo}' holds no {marker} (looked in it and in its pretrained_model/)."
         )
     if path.exists() or "/" not in path_or_repo or path_or_repo.startswith((".", "/", "~")):
-        raise FileNotFoundError(f"base_path '{path_or_repo}' is neither a checkpoint folder nor a hub repo id.")
-    return Path(snapshot_download(repo_id=path_or_repo))
+        raise FileNotFoundError(
+            f"--policy.base_path='{path_or_repo}' is neither a checkpoint folder nor a hub repo id."
+        )
+    return _download(path_or_repo)
 
 
-def load_fdp_config(path_or_repo: str):
-    """The ``FDPConfig`` saved in a checkpoint; raises if the checkpoint is not an FDP policy."""
-    from lerobot.configs import PreTrainedConfig
-
-    from lerobot_fdp.policy.configuration_fdp import FDPConfig
-
-    directory = resolve_checkpoint_dir(path_or_repo)
-    config = PreTrainedConfig.from_pretrained(directory)
-    if not isinstance(config, FDPConfig):
-        raise ValueError(f"base_path '{path_or_repo}' is a '{config.type}' policy, not an 'fdp' one.")
-    return config
+@functools.cache
+def _download(repo_id: str) -> Path:
+    return Path(snapshot_download(repo_id=repo_id))
 
 
-def load_state_dict(path_or_repo: str) -> dict[str, torch.Tensor]:
-    return load_file(resolve_checkpoint_dir(path_or_repo) / WEIGHTS_NAME)
+@dataclass(frozen=True)
+class BaseCheckpoint:
+    """A checkpoint a residual phase trains over: a base-phase FDP checkpoint (its base is frozen)
+    or a residual-phase one (its base is frozen, its residual fine-tuned)."""
+
+    source: str  # what it was resolved from: a folder or hub id (after validation-based choice)
+    directory: Path  # the local folder holding config.json and model.safetensors
+    config: PreTrainedConfig  # its FDPConfig
+
+    @classmethod
+    def resolve(cls, base_path: str, selection: str = "last") -> BaseCheckpoint:
+        source = str(best_checkpoint(base_path)) if selection == "validation" else str(base_path)
+        directory = resolve_checkpoint_dir(source)
+        config = PreTrainedConfig.from_pretrained(directory)
+        if config.type != "fdp":
+            raise ValueError(f"--policy.base_path='{source}' is a '{config.type}' policy, not an 'fdp' one.")
+        if config.phase == "cfg":
+            raise ValueError(f"--policy.base_path='{source}' is a cfg-phase checkpoint; train a base phase first.")
+        return cls(source, directory, config)
+
+    @property
+    def is_residual(self) -> bool:
+        return self.config.phase == "residual"
+
+    def adopt_architecture_into(self, config) -> None:
+        """Set ``config``'s unset base-defined fields to the base's; raise for an explicit value that
+        differs (``crop_shape=None`` counts as unset)."""
+        for name in BASE_DEFINED_FIELDS:
+            ours, theirs = _as_list(getattr(config, name)), _as_list(getattr(self.config, name))
+            if ours is None:
+                if theirs is not None:
+                    logging.info("FDP residual phase: %s=%s taken from the base checkpoint.", name, theirs)
+                setattr(config, name, getattr(self.config, name))
+            elif ours != theirs:
+                raise ValueError(
+                    f"--policy.{name}={ours} conflicts with the base checkpoint '{self.source}' "
+                    f"({name}={theirs}); the frozen base defines it, so drop the flag."
+                )
+
+    def check_features(self, config) -> None:
+        """The run must feed the base the features it was trained on: same keys, shapes, order."""
+        keys = config.used_keys if self.is_residual else config.base_keys
+        ours = {key: list(config.input_features[key].shape) for key in keys}
+        theirs = {key: list(self.config.input_features[key].shape) for key in self.config.used_keys}
+        if list(ours) != list(theirs) and sorted(ours.items()) == sorted(theirs.items()):
+            raise ValueError(
+                f"--policy.priority='{config.priority}' orders the base's features as {list(ours)}, but the "
+                f"base checkpoint '{self.source}' (priority '{self.config.priority}') concatenates them as "
+                f"{list(theirs)}; write them in the base's order."
+            )
+        ours[ACTION], theirs[ACTION] = list(config.action_feature.shape), list(self.config.action_feature.shape)
+        if ours != theirs:
+            what = "input" if self.is_residual else "prioritised"
+            raise ValueError(
+                f"The base checkpoint '{self.source}' does not match this run: it was trained on {theirs}, "
+                f"this run's {what} features are {ours}."
+            )
+        if self.is_residual and (self.config.composition, self.config.zero_layer) != (
+            config.composition,
+            config.zero_layer,
+        ):
+            raise ValueError(
+                f"Adapting '{self.source}' needs --policy.composition={self.config.composition} and "
+                f"--policy.zero_layer={self.config.zero_layer}; got {config.composition} and {config.zero_layer}."
+            )
+
+    def load_weights_into(self, policy: torch.nn.Module) -> None:
+        """The base's weights into ``policy.base`` (a residual checkpoint's: into the whole policy)."""
+        state = load_file(self.directory / WEIGHTS_NAME)
+        if self.is_residual:
+            target = policy
+        else:
+            target, state = policy.base, {k.removeprefix("base."): v for k, v in state.items() if k.startswith("base.")}
+        missing, unexpected = target.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"The base checkpoint '{self.source}' does not fit this architecture: "
+                f"missing {sorted(missing)}, unexpected {sorted(unexpected)}."
+            )
+
+
+def adopt_architecture(config) -> None:
+    """Resolve ``config.base_path`` (choosing by validation loss if asked) and take the base's
+    architecture into ``config``; afterwards ``base_path`` names the chosen checkpoint."""
+    base = BaseCheckpoint.resolve(config.base_path, config.base_selection)
+    base.adopt_architecture_into(config)
+    config.base_path, config.base_selection = base.source, "last"
+
+
+def load_base(policy: torch.nn.Module) -> None:
+    """Check ``policy.config`` against its base checkpoint and load the base's weights. The weights
+    then live in the policy: ``base_source`` records the checkpoint, ``base_path`` is cleared, so a
+    saved residual checkpoint is self-contained."""
+    config = policy.config
+    base = BaseCheckpoint.resolve(config.base_path)
+    base.check_features(config)
+    base.load_weights_into(policy)
+    config.base_source, config.base_path = base.source, None
 
 
 def load_normalizer_stats(path_or_repo: str) -> dict[str, dict[str, torch.Tensor]]:
-    """Normalisation statistics of the checkpoint's preprocessor, keyed by feature."""
-    config_filename = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
-    directory = resolve_checkpoint_dir(path_or_repo, marker=config_filename)
-    pipeline = PolicyProcessorPipeline.from_pretrained(directory, config_filename=config_filename)
+    """Normalisation statistics of a checkpoint's preprocessor, keyed by feature."""
+    directory = resolve_checkpoint_dir(path_or_repo, marker=PREPROCESSOR_CONFIG)
+    pipeline = PolicyProcessorPipeline.from_pretrained(directory, config_filename=PREPROCESSOR_CONFIG)
     for step in pipeline.steps:
         if isinstance(step, NormalizerProcessorStep):
             return {key: dict(stats) for key, stats in (step.stats or {}).items()}
     raise ValueError(f"The preprocessor of '{path_or_repo}' has no normalizer step.")
+
+
+def pinned_base_stats(config, dataset_stats):
+    """``dataset_stats`` with the base checkpoint's statistics for the action and every feature the
+    base was trained on, so the frozen base sees exactly what it was trained on (also when the
+    residual is trained on another dataset)."""
+    source = config.base_path or config.base_source
+    if config.phase != "residual" or source is None or dataset_stats is None:
+        return dataset_stats
+    base = BaseCheckpoint.resolve(source)
+    base_stats = load_normalizer_stats(source)
+    stats = dict(dataset_stats)
+    for key in (ACTION, *base.config.used_keys):
+        stats[key] = base_stats[key]
+    return stats
+
+
+def _as_list(value):
+    return list(value) if isinstance(value, tuple) else value

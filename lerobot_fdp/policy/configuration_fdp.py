@@ -2,64 +2,126 @@
 
 from __future__ import annotations
 
-import logging
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
+from lerobot_fdp.policy import base_checkpoint
 from lerobot_fdp.policy.priority import ModalityPriority, parse_priority
 
 PHASES = ("base", "residual", "cfg")
 COMPOSITIONS = ("blockwise", "output", "poco")
 ZERO_LAYERS = ("conv", "linear")
+FINAL_LAYER_INITS = ("gaussian", "zero")
+BASE_SELECTIONS = ("last", "validation")
 
-# Fields that define the frozen base network; a residual-phase config adopts them from the base.
-BASE_DEFINED_FIELDS = (
-    "n_obs_steps",
-    "horizon",
-    "dim_model",
-    "n_layers",
-    "n_heads",
-    "mlp_ratio",
-    "dropout",
-    "lowdim_hidden_dim",
-    "lowdim_embed_dim",
-    "crop_shape",
-    "final_layer_init",
-    "num_train_timesteps",
-    "beta_schedule",
-    "beta_start",
-    "beta_end",
-    "clip_sample",
-    "clip_sample_range",
-)
+# The defaults of the fields the frozen base defines (the paper's DiT-S and noise schedule). A field
+# left unset (None) takes this value in the base and cfg phases, and the base checkpoint's value in
+# the residual phase; a value set explicitly must then agree with the base.
+BASE_DEFAULTS = {
+    "n_obs_steps": 2,
+    "horizon": 16,
+    "dim_model": 384,
+    "n_layers": 12,
+    "n_heads": 6,
+    "mlp_ratio": 4.0,
+    "dropout": 0.0,
+    "final_layer_init": "gaussian",
+    "lowdim_hidden_dim": 256,
+    "lowdim_embed_dim": 64,
+    "num_train_timesteps": 100,
+    "beta_schedule": "squaredcos_cap_v2",
+    "beta_start": 0.0001,
+    "beta_end": 0.02,
+    "clip_sample": True,
+    "clip_sample_range": 1.0,
+}
 
 
 @PreTrainedConfig.register_subclass("fdp")
 @dataclass
 class FDPConfig(PreTrainedConfig):
-    """Factorized Diffusion Policy.
+    """Factorized Diffusion Policy, and the DP-DiT, PoCo and CFG baselines.
 
     Phases (``phase``):
       - ``base``: a DiT conditioned on the prioritised group of ``priority`` only. With a single
         group it conditions on every modality jointly: the DP-DiT baseline.
-      - ``residual``: loads the base from ``base_path``, freezes it and trains a residual on all
+      - ``residual``: takes the base from ``base_path``, freezes it and trains a residual on all
         modalities with ``||eps - eps_theta(y^{1:k}) - eps_phi(y^{1:M})||^2``; sampling uses
-        ``eps_theta + eps_phi``. ``composition`` picks how the two are joined:
-        ``blockwise`` (paper Fig. [c], ViT residual added to the base's blocks through zero layers),
-        ``output`` (Fig. [b], a second DiT whose output is added) or ``poco`` (a second DiT trained
-        independently on all modalities, sampled with ``eps_theta + poco_weight * eps_phi``).
-        If ``base_path`` is itself a residual-phase checkpoint, its residual is fine-tuned
-        (few-shot adaptation) and its normalisation is kept.
+        ``eps_theta + eps_phi``. If ``base_path`` is itself a residual-phase checkpoint, its residual
+        is fine-tuned (few-shot adaptation) and its normalisation is kept.
       - ``cfg``: classifier-free guidance baseline: one DiT on all modalities with the
         de-prioritised group dropped with probability ``cfg_drop_prob`` during training, sampled
         with ``(1 + w) eps(y^{1:M}) - w eps(y^{1:k})``, ``w = cfg_weight``.
+
+    Fields marked *base-defined* describe the base network. Left unset (``None``) they take the
+    paper's value (in brackets) in the base and cfg phases, and the base checkpoint's value in the
+    residual phase, read when the policy or its dataset window is first built (no file or network
+    I/O happens while the config is parsed). Set explicitly in the residual phase, they must agree
+    with the base, or building the policy fails naming the flag.
+
+    Args:
+        n_obs_steps: *Base-defined* [2]. Observation steps the policy sees (the current one and
+            ``n_obs_steps - 1`` before it).
+        horizon: *Base-defined* [16]. Length of the predicted action chunk.
+        n_action_steps: Actions of each chunk executed before the next chunk is sampled; at most
+            ``horizon - n_obs_steps + 1``.
+        normalization_mapping: ``FeatureType`` name -> ``NormalizationMode`` for LeRobot's normaliser.
+        priority: The modality order, ``prioritised>rest`` (e.g. ``prop>vision``, ``vision>tactile``;
+            see ``lerobot_fdp.policy.priority``). One group (``prop,vision``) conditions one model on
+            everything. Within a group, features are concatenated in the order written.
+        phase: ``base``, ``residual`` or ``cfg`` (above).
+        composition: Residual phase: how base and residual are joined. ``blockwise`` (paper Fig. [c]:
+            a ViT residual added to the base's blocks through zero layers), ``output`` (Fig. [b]: a
+            second DiT whose zero-initialised output is added) or ``poco`` (a second DiT trained
+            independently on all modalities, sampled with ``eps_theta + poco_weight * eps_phi``).
+        zero_layer: Block-wise composition: the zero layer mapping each residual block's observation
+            tokens onto the base's action tokens, ``conv`` (token-mixing 1x1 conv) or ``linear``.
+        base_path: Residual phase: the base checkpoint. A checkpoint folder (``.../pretrained_model``,
+            ``out/checkpoints/last``), a ``lerobot-train`` run folder with ``base_selection=validation``,
+            or a hub repo id.
+        base_source: Where the base came from, recorded once its weights live inside this policy (a
+            saved residual checkpoint no longer needs ``base_path``). Set by the policy, not by users.
+        base_selection: ``last``: ``base_path`` is the checkpoint to use; ``validation``: ``base_path``
+            is a base run trained with ``--dataset.eval_split`` and ``--eval_steps``, and its
+            checkpoint with the lowest held-out loss is taken.
+        poco_weight: PoCo's weight on the second model's noise prediction.
+        cfg_drop_prob: CFG: probability of dropping the de-prioritised group in a training sample.
+        cfg_weight: CFG: the guidance weight ``w``.
+        dim_model: *Base-defined* [384]. DiT width (the residual uses the same).
+        n_layers: *Base-defined* [12]. DiT blocks (the block-wise residual has as many).
+        n_heads: *Base-defined* [6]. Attention heads; must divide ``dim_model``.
+        mlp_ratio: *Base-defined* [4.0]. Width of each block's MLP relative to ``dim_model``.
+        dropout: *Base-defined* [0.0]. Dropout in attention and MLPs.
+        final_layer_init: *Base-defined* [gaussian]. Init of the final AdaLN layer: ``gaussian`` (the
+            paper's choice) or ``zero`` (DiT's).
+        lowdim_hidden_dim: *Base-defined* [256]. Hidden width of each vector modality's MLP encoder.
+        lowdim_embed_dim: *Base-defined* [64]. Output width of each vector modality's MLP encoder.
+        crop_shape: *Base-defined* [None: no crop]. (H, W) random crop in training, centre crop in
+            evaluation, for every camera. In the residual phase None means the base's.
+        num_train_timesteps: *Base-defined* [100]. DDPM training steps.
+        num_inference_steps: DDIM sampling steps.
+        beta_schedule: *Base-defined* [squaredcos_cap_v2]. diffusers' beta schedule name.
+        beta_start: *Base-defined* [0.0001]. First beta of a linear schedule.
+        beta_end: *Base-defined* [0.02]. Last beta of a linear schedule.
+        clip_sample: *Base-defined* [True]. Clip denoised samples to ``clip_sample_range``.
+        clip_sample_range: *Base-defined* [1.0]. The clipping bound.
+        use_ema: Keep an exponential moving average of the trained weights for evaluation and saving.
+        ema_decay: The EMA's maximum decay.
+        ema_power: The EMA warm-up power (diffusers' ``EMAModel``).
+        optimizer_lr: AdamW learning rate (paper: 1e-4).
+        optimizer_betas: AdamW betas.
+        optimizer_eps: AdamW epsilon.
+        optimizer_weight_decay: AdamW weight decay (paper: 1e-3).
+        optimizer_grad_clip_norm: Gradient-norm clip.
+        scheduler_name: diffusers' learning-rate schedule.
+        scheduler_warmup_steps: Learning-rate warm-up steps.
     """
 
     # Inputs / outputs structure.
-    n_obs_steps: int = 2
-    horizon: int = 16
+    n_obs_steps: int | None = None
+    horizon: int | None = None
     n_action_steps: int = 8
 
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -77,45 +139,40 @@ class FDPConfig(PreTrainedConfig):
     composition: str = "blockwise"
     zero_layer: str = "conv"
     base_path: str | None = None
-    # Set once the base's weights live inside this policy (a saved residual checkpoint): the
-    # checkpoint then no longer needs ``base_path`` to exist. Records where the base came from.
     base_source: str | None = None
-    # "last": base_path is the checkpoint to use; "validation": base_path is a base run whose
-    # checkpoints were validated (--dataset.eval_split, --eval_steps) and the best one is taken.
     base_selection: str = "last"
     poco_weight: float = 0.1
     cfg_drop_prob: float = 0.2
     cfg_weight: float = 0.1
 
-    # DiT backbone (defaults: the paper's DiT-S).
-    dim_model: int = 384
-    n_layers: int = 12
-    n_heads: int = 6
-    mlp_ratio: float = 4.0
-    dropout: float = 0.0
-    # "gaussian" (the paper's choice for the final AdaLN layer) or "zero" (original DiT).
-    final_layer_init: str = "gaussian"
+    # DiT backbone.
+    dim_model: int | None = None
+    n_layers: int | None = None
+    n_heads: int | None = None
+    mlp_ratio: float | None = None
+    dropout: float | None = None
+    final_layer_init: str | None = None
 
     # Observation encoders: one untrained ResNet-18 per camera, one MLP per vector feature.
-    lowdim_hidden_dim: int = 256
-    lowdim_embed_dim: int = 64
+    lowdim_hidden_dim: int | None = None
+    lowdim_embed_dim: int | None = None
     crop_shape: tuple[int, int] | None = None
 
     # Noise schedule: DDPM for training, DDIM for sampling (diffusers).
-    num_train_timesteps: int = 100
+    num_train_timesteps: int | None = None
     num_inference_steps: int = 8
-    beta_schedule: str = "squaredcos_cap_v2"
-    beta_start: float = 0.0001
-    beta_end: float = 0.02
-    clip_sample: bool = True
-    clip_sample_range: float = 1.0
+    beta_schedule: str | None = None
+    beta_start: float | None = None
+    beta_end: float | None = None
+    clip_sample: bool | None = None
+    clip_sample_range: float | None = None
 
     # Exponential moving average of the trained weights, used for evaluation and saving.
     use_ema: bool = True
     ema_decay: float = 0.9999
     ema_power: float = 0.75
 
-    # Optimisation (paper: lr 1e-4, weight decay 1e-3).
+    # Optimisation.
     optimizer_lr: float = 1e-4
     optimizer_betas: tuple[float, float] = (0.95, 0.999)
     optimizer_eps: float = 1e-8
@@ -125,36 +182,57 @@ class FDPConfig(PreTrainedConfig):
     scheduler_warmup_steps: int = 500
 
     def __post_init__(self):
+        """Validates; reads no file. The residual phase's base-defined fields are filled later."""
         super().__post_init__()
+        self._base_adopted = False
         _check_choice("phase", self.phase, PHASES)
         _check_choice("composition", self.composition, COMPOSITIONS)
         _check_choice("zero_layer", self.zero_layer, ZERO_LAYERS)
-        _check_choice("final_layer_init", self.final_layer_init, ("gaussian", "zero"))
-        _check_choice("base_selection", self.base_selection, ("last", "validation"))
-        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
-            raise ValueError(
-                f"n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
-                f"= {self.horizon - self.n_obs_steps + 1}."
-            )
-        if self.dim_model % self.n_heads:
-            raise ValueError(f"dim_model={self.dim_model} must be divisible by n_heads={self.n_heads}.")
+        _check_choice("base_selection", self.base_selection, BASE_SELECTIONS)
+        if self.final_layer_init is not None:
+            _check_choice("final_layer_init", self.final_layer_init, FINAL_LAYER_INITS)
         if not 0.0 <= self.cfg_drop_prob < 1.0:
-            raise ValueError(f"cfg_drop_prob={self.cfg_drop_prob} must be in [0, 1).")
-        if self.phase == "residual" and not self.base_path and not self._base_embedded:
-            raise ValueError("phase=residual needs --policy.base_path=<base checkpoint dir or hub id>.")
-        if self.phase == "residual" and self.base_path and not self._base_embedded:
-            if self.base_selection == "validation":
-                from lerobot_fdp.policy.validation import best_checkpoint
-
-                self.base_path, self.base_selection = str(best_checkpoint(self.base_path)), "last"
-            self._adopt_base_architecture()
+            raise ValueError(f"--policy.cfg_drop_prob={self.cfg_drop_prob} must be in [0, 1).")
+        if self.phase == "residual":
+            if self.base_path is None and self.base_source is None:
+                raise ValueError("phase=residual needs --policy.base_path=<base checkpoint dir, run dir or hub id>.")
+            if self.base_path is None and self.needs_base_architecture:
+                raise ValueError(
+                    "This residual-phase config has no base_path, so its base-defined fields must be set: "
+                    + ", ".join(name for name in BASE_DEFAULTS if getattr(self, name) is None)
+                )
+        else:
+            if self.base_path is not None:
+                raise ValueError(f"--policy.base_path is read in the residual phase only; phase={self.phase}.")
+            for name, default in BASE_DEFAULTS.items():
+                if getattr(self, name) is None:
+                    setattr(self, name, default)
+        if not self.needs_base_architecture:
+            self.check_architecture()
 
     # --- derived ----------------------------------------------------------------------------
 
     @property
-    def _base_embedded(self) -> bool:
-        """True for a saved residual checkpoint, whose weights already hold the base."""
-        return self.base_path is None and self.base_source is not None
+    def needs_base_architecture(self) -> bool:
+        """True while base-defined fields wait for the base checkpoint (residual phase)."""
+        return any(getattr(self, name) is None for name in BASE_DEFAULTS)
+
+    def adopt_base_architecture(self) -> None:
+        """Residual phase: fill the base-defined fields from the base checkpoint and check those set
+        explicitly against it (reads the checkpoint once; see ``base_checkpoint.adopt_architecture``)."""
+        if self.phase == "residual" and self.base_path is not None and not self._base_adopted:
+            base_checkpoint.adopt_architecture(self)
+            self._base_adopted = True
+            self.check_architecture()
+
+    def check_architecture(self) -> None:
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"--policy.n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
+                f"= {self.horizon - self.n_obs_steps + 1}."
+            )
+        if self.dim_model % self.n_heads:
+            raise ValueError(f"--policy.dim_model={self.dim_model} must be divisible by n_heads={self.n_heads}.")
 
     @property
     def resolved_priority(self) -> ModalityPriority:
@@ -177,10 +255,12 @@ class FDPConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int]:
+        self.adopt_base_architecture()  # the dataset window depends on the base's n_obs_steps
         return list(range(1 - self.n_obs_steps, 1))
 
     @property
     def action_delta_indices(self) -> list[int]:
+        self.adopt_base_architecture()  # ... and horizon
         return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
 
     @property
@@ -190,6 +270,7 @@ class FDPConfig(PreTrainedConfig):
     @property
     def drop_n_last_frames(self) -> int:
         """Frames at each episode's end that lerobot-train's sampler skips (mostly padded chunks)."""
+        self.adopt_base_architecture()
         return self.horizon - self.n_action_steps - self.n_obs_steps + 1
 
     def get_optimizer_preset(self) -> AdamWConfig:
@@ -205,9 +286,11 @@ class FDPConfig(PreTrainedConfig):
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
-        """Resolve the priority against the features; raises before any training step."""
+        """Resolve the priority against the features (and, in the residual phase, take the base's
+        architecture); raises before any training step."""
         if self.action_feature is None:
             raise ValueError("FDP needs an 'action' output feature.")
+        self.adopt_base_architecture()
         priority = self.resolved_priority
         if self.phase != "base" and len(priority.groups) < 2:
             raise ValueError(
@@ -218,30 +301,6 @@ class FDPConfig(PreTrainedConfig):
             if key in self.image_features and self.crop_shape is not None:
                 if any(c > s for c, s in zip(self.crop_shape, shape[1:], strict=True)):
                     raise ValueError(f"crop_shape={self.crop_shape} is larger than '{key}' of shape {shape}.")
-
-    # --- residual phase ---------------------------------------------------------------------
-
-    def _adopt_base_architecture(self) -> None:
-        """Copy the base-defining fields from the base checkpoint's config."""
-        from lerobot_fdp.policy.base_checkpoint import load_fdp_config
-
-        base = load_fdp_config(self.base_path)
-        defaults = {f.name: f.default for f in fields(FDPConfig) if f.name in BASE_DEFINED_FIELDS}
-        for name in BASE_DEFINED_FIELDS:
-            ours, theirs = getattr(self, name), getattr(base, name)
-            if _normalise(ours) == _normalise(theirs):
-                continue
-            if _normalise(ours) != _normalise(defaults[name]):
-                raise ValueError(
-                    f"--policy.{name}={ours} conflicts with the base checkpoint '{self.base_path}' "
-                    f"({name}={theirs}); the frozen base defines it, so drop the flag."
-                )
-            logging.info("FDP residual phase: %s=%s taken from the base checkpoint.", name, theirs)
-            setattr(self, name, theirs)
-
-
-def _normalise(value):
-    return list(value) if isinstance(value, tuple) else value
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:

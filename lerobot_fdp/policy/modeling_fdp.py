@@ -19,11 +19,11 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
-from lerobot_fdp.policy.base_checkpoint import load_fdp_config, load_state_dict
-from lerobot_fdp.policy.configuration_fdp import FDPConfig
-from lerobot_fdp.nn.conditional_dit import ConditionalDiT
-from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
+from lerobot_fdp.nn.conditional_dit import ConditionalDiT
+from lerobot_fdp.policy.base_checkpoint import load_base
+from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.policy.validation import ValidationLoss, validation_draws, write_validation_loss
 
 
@@ -55,8 +55,8 @@ class FDPPolicy(PreTrainedPolicy):
         )
         self.residual = self._make_residual({key: features[key] for key in priority.all_keys}, action_dim)
         if config.phase == "residual":
-            if config.base_path is not None:
-                self._load_base(config.base_path)
+            if config.base_path is not None:  # else a saved residual checkpoint: the base is in its weights
+                load_base(self)
             self.base.requires_grad_(False)
             self.base.eval()
 
@@ -100,42 +100,6 @@ class FDPPolicy(PreTrainedPolicy):
         # ordinary full-conditional DiT trained on its own.
         final_init = "zero" if config.composition == "output" else config.final_layer_init
         return ConditionalDiT(features, action_dim, config, final_layer_init=final_init)
-
-    def _load_base(self, base_path: str) -> None:
-        """Load the frozen base (or, from a residual checkpoint, base and residual) from ``base_path``."""
-        config = self.config
-        source = load_fdp_config(base_path)
-        if source.phase == "cfg":
-            raise ValueError(f"base_path '{base_path}' is a cfg-phase checkpoint; train a base phase first.")
-        keys = config.base_keys if source.phase == "base" else config.used_keys
-        ours = {key: list(config.input_features[key].shape) for key in keys}
-        theirs = {key: list(source.input_features[key].shape) for key in source.used_keys}
-        ours[ACTION] = list(config.action_feature.shape)
-        theirs[ACTION] = list(source.action_feature.shape)
-        if ours != theirs:
-            raise ValueError(
-                f"The base checkpoint '{base_path}' does not match this run: it was trained on {theirs}, "
-                f"this run's {'prioritised' if source.phase == 'base' else 'input'} features are {ours}."
-            )
-        state = load_state_dict(base_path)
-        if source.phase == "base":
-            prefix = "base."
-            target, state = self.base, {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
-        else:
-            if (source.composition, source.zero_layer) != (config.composition, config.zero_layer):
-                raise ValueError(
-                    f"Adapting '{base_path}' needs composition={source.composition} and "
-                    f"zero_layer={source.zero_layer}; got {config.composition} and {config.zero_layer}."
-                )
-            target = self
-        missing, unexpected = target.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ValueError(
-                f"The base checkpoint '{base_path}' does not fit this architecture: "
-                f"missing {sorted(missing)}, unexpected {sorted(unexpected)}."
-            )
-        # From now on the weights live in this policy: a saved checkpoint is self-contained.
-        config.base_source, config.base_path = str(base_path), None
 
     # --- LeRobot policy API -----------------------------------------------------------------
 
@@ -238,17 +202,18 @@ class FDPPolicy(PreTrainedPolicy):
     def _predicted_noise(self, x: Tensor, timesteps: Tensor, context) -> Tensor:
         """The sampling rule of each method. (B, H, A) -> (B, H, A)."""
         config = self.config
-        base_cond, other = context
+        base_cond, other = context  # (B, D); residual context (B, S, D) or (B, D), cfg's (B, D)
         if config.phase == "base":
-            return self.base(x, timesteps, base_cond)
+            return self.base(x, timesteps, base_cond)  # (B, H, A)
         if config.phase == "cfg":
-            both = self.base(torch.cat([x, x]), torch.cat([timesteps, timesteps]), torch.cat([base_cond, other]))
-            full, prioritized = both.chunk(2)
-            return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized
+            both = self.base(torch.cat([x, x]), torch.cat([timesteps, timesteps]), torch.cat([base_cond, other]))  # (2B, H, A)
+            full, prioritized = both.chunk(2)  # 2 x (B, H, A)
+            return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized  # (B, H, A)
         if config.composition == "blockwise":
-            return self.base(x, timesteps, base_cond, block_residuals=self.residual(x, timesteps, other))
+            block_residuals = self.residual(x, timesteps, other)  # n_layers x (B, H, D)
+            return self.base(x, timesteps, base_cond, block_residuals=block_residuals)  # (B, H, A)
         weight = config.poco_weight if config.composition == "poco" else 1.0
-        return self.base(x, timesteps, base_cond) + weight * self.residual(x, timesteps, other)
+        return self.base(x, timesteps, base_cond) + weight * self.residual(x, timesteps, other)  # (B, H, A)
 
     def _training_noise(self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor]) -> Tensor:
         """The prediction the loss compares with the true noise. The frozen base has no trainable
