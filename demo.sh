@@ -4,4 +4,4 @@ set -euo pipefail
 cd "$(dirname "$0")"
 python=$(bash scripts/ensure_venv.sh)
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl} WANDB_MODE=disabled
-exec "$python" examples/demo.py "$@"
+exec "$python" -m examples.demo "$@"  # from the root, so that it imports the benchmarks package

@@ -1,7 +1,7 @@
 """Success rate of a scripted expert over seeded episodes (no rendering, recorder's seeding).
 
-    python benchmarks/experts_success.py --env adroit --task door --episodes 50 [--seed 0] [-v]
-    python benchmarks/experts_success.py --env metaworld --task all --episodes 20   # all 50 v3 tasks
+    python -m benchmarks.experts_success --env adroit --task door --episodes 50 [--seed 0] [-v]
+    python -m benchmarks.experts_success --env metaworld --task all --episodes 20   # all 50 v3 tasks
 """
 
 from __future__ import annotations

@@ -4,9 +4,9 @@ Measures, in one run and at the same number of DDIM steps: DP-DiT (one DiT on ev
 FDP output composition, FDP block-wise composition (conv and linear zero layers) and LeRobot's
 own ``diffusion`` policy (UNet). Run:
 
-    .venv/bin/python benchmarks/speed.py                 # paper-sized DiT-S, low-dim Adroit Door shapes
-    .venv/bin/python benchmarks/speed.py --camera 96     # plus one 96x96 camera
-    .venv/bin/python benchmarks/speed.py --device cuda   # on a GPU
+    .venv/bin/python -m benchmarks.speed                 # paper-sized DiT-S, low-dim Adroit Door shapes
+    .venv/bin/python -m benchmarks.speed --camera 96     # plus one 96x96 camera
+    .venv/bin/python -m benchmarks.speed --device cuda   # on a GPU
 
 Numbers are medians over repeats; models are measured interleaved so that machine noise hits all.
 """

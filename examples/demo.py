@@ -5,6 +5,9 @@ the DP-DiT baseline with ``lerobot-train``, evaluate the FDP base, FDP and DP-Di
 
     ./demo.sh                      # the defaults below (runtime: see the README)
     ./demo.sh --demos 10 --steps 300 --episodes 4   # a quick look
+
+``demo.sh`` runs it as a module from the repository root (``python -m examples.demo``), where the
+``benchmarks`` package it imports the runner from is importable.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from pathlib import Path
 # The demo's heaviest step (DP-DiT's ResNet) is compute-bound: use every core for it.
 os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
 
-from lerobot_fdp.experiments import LABELS, Budget, Runner, Task  # noqa: E402
+from benchmarks.runner import LABELS, Budget, Runner, Task  # noqa: E402
 
 
 def main() -> None:

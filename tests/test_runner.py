@@ -1,4 +1,5 @@
-"""The experiment runner's bookkeeping: resuming, shared base runs, aggregation over seeds, the published table."""
+"""The benchmark runner's bookkeeping (resuming, shared base runs, stopping), aggregation over seeds, the
+published table, and the evidence and episode-statistics scripts' helpers."""
 
 import json
 import shutil
@@ -9,7 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_fdp.experiments import Runner, Task, markdown_table, plot, summarise
+from benchmarks import episode_stats, evidence
+from benchmarks.report import markdown_table, plot, summarise
+from benchmarks.runner import Budget, Runner, Task
+
+# The working folder of the runner processes a test starts: where ``benchmarks`` imports from.
+REPOSITORY = Path(__file__).parents[1]
 
 
 def row(seed, success, method="fdp_blockwise", shift="none"):
@@ -30,6 +36,7 @@ def test_summary_is_mean_and_std_over_seeds(tmp_path):
     assert (tmp_path / "results.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_a_step_reruns_from_scratch_over_what_an_interrupted_attempt_left(tmp_path):
     out = tmp_path / "run"
     (out / "checkpoints").mkdir(parents=True)
@@ -71,8 +78,6 @@ def test_demos_whose_folder_was_deleted_are_recorded_again_despite_their_done_ma
 
 
 def test_every_training_and_evaluation_runs_on_the_budget_device(tmp_path, monkeypatch):
-    from lerobot_fdp.experiments import Budget
-
     commands = []
 
     def record(self, command, log, output):
@@ -113,13 +118,14 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
                                                   "fdp_blockwise-prop_gt_env-state"]
 
 
+@pytest.mark.slow
 def test_a_runner_waits_for_a_run_another_runner_process_is_training_and_reuses_it(tmp_path, monkeypatch):
     import subprocess
 
     run, held = tmp_path / "seed0" / "base-prop_gt_env-state", tmp_path / "held"
     other_runner = f"""
 import pathlib, time
-from lerobot_fdp.experiments import Runner
+from benchmarks.runner import Runner
 run = pathlib.Path({str(run)!r})
 with Runner(pathlib.Path({str(tmp_path)!r}), verbose=False)._hold(run):
     pathlib.Path({str(held)!r}).touch()
@@ -127,7 +133,7 @@ with Runner(pathlib.Path({str(tmp_path)!r}), verbose=False)._hold(run):
     run.mkdir(parents=True)
     (run / "wall_time.json").write_text("{{}}")
 """
-    other = subprocess.Popen([sys.executable, "-c", other_runner])
+    other = subprocess.Popen([sys.executable, "-c", other_runner], cwd=REPOSITORY)
     deadline = time.time() + 120
     while not held.exists() and other.poll() is None and time.time() < deadline:
         time.sleep(0.05)
@@ -179,7 +185,7 @@ time.sleep(120)
 
 RUNNER_OF_THREE_STEPS = """
 import pathlib, sys
-from lerobot_fdp.experiments import Runner
+from benchmarks.runner import Runner
 
 root = pathlib.Path(sys.argv[1])
 runner = Runner(root, verbose=False)
@@ -199,11 +205,14 @@ def is_running(pid: int) -> bool:
     return state != "Z"  # a zombie has exited; only its parent has not reaped it
 
 
+@pytest.mark.slow
 def test_sigterm_to_a_runner_stops_its_steps_with_their_workers_and_starts_no_more(tmp_path):
     import signal
     import subprocess
 
-    runner = subprocess.Popen([sys.executable, "-c", RUNNER_OF_THREE_STEPS, str(tmp_path), STEP_WITH_A_WORKER])
+    runner = subprocess.Popen(
+        [sys.executable, "-c", RUNNER_OF_THREE_STEPS, str(tmp_path), STEP_WITH_A_WORKER], cwd=REPOSITORY
+    )
     pid_files = [tmp_path / "a.pids", tmp_path / "b.pids"]
     deadline = time.monotonic() + 180  # a loaded machine imports lerobot slowly
     while not all(f.exists() and f.read_text() for f in pid_files):
@@ -221,25 +230,12 @@ def test_sigterm_to_a_runner_stops_its_steps_with_their_workers_and_starts_no_mo
     assert not (tmp_path / "c.log").exists()  # the queued third step never started
 
 
-BENCHMARKS = Path(__file__).parents[1] / "benchmarks"
-
-
-def load_benchmark(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def result_row(seed: int, method: str, success: float) -> dict:
     return {"task": "door", "demos": 10, "seed": seed, "method": method, "priority": "", "shift": "none",
             "success": success}
 
 
 def test_evidence_merge_row_keeps_rows_another_runner_wrote_to_the_same_root(tmp_path):
-    evidence = load_benchmark("evidence")
     results_file = tmp_path / "results.json"
     evidence.merge_row(results_file, result_row(0, "dp_dit", 10.0))  # runner A
     rows = evidence.merge_row(results_file, result_row(1, "dp_dit", 30.0))  # runner B, started before A wrote
@@ -252,8 +248,6 @@ def test_evidence_merge_row_keeps_rows_another_runner_wrote_to_the_same_root(tmp
 
 def test_evidence_root_lock_excludes_every_other_holder_until_released(tmp_path):
     import fcntl
-
-    evidence = load_benchmark("evidence")
 
     def try_lock() -> bool:  # what another runner's process would get: its own open file, its own flock
         with open(tmp_path / ".results.lock", "a") as other:
@@ -269,7 +263,6 @@ def test_evidence_root_lock_excludes_every_other_holder_until_released(tmp_path)
 
 
 def test_episode_stats_count_episodes_that_reached_each_reward_level():
-    episode_stats = load_benchmark("episode_stats")
     eval_info = {"per_task": [
         {"metrics": {"max_rewards": [-0.2, 1.9, 10.0], "sum_rewards": [-100.0, 50.0, 2000.0], "successes": [False] * 3}},
         {"metrics": {"max_rewards": [20.0], "sum_rewards": [150.0], "successes": [True]}},
@@ -280,7 +273,6 @@ def test_episode_stats_count_episodes_that_reached_each_reward_level():
 
 
 def test_episode_stats_over_seeds_merge_only_runs_that_differ_in_their_seed():
-    episode_stats = load_benchmark("episode_stats")
     def stats(success):
         return {"episodes": 50, "success %": success, "mean return": 2 * success}
     rows = [(Path("r/10demos/seed0/eval/dp_dit-joint-none/eval_info.json"), stats(10.0)),
