@@ -38,6 +38,7 @@ def internal_import_graph() -> dict[str, set[str]]:
     return {name: imported_modules(path) & set(MODULES) - {name} for name, path in MODULES.items()}
 
 
+@pytest.mark.slow  # a fresh interpreter
 def test_importing_the_package_registers_policy_envs_robot_and_teleoperators():
     code = (
         "import lerobot_policy_fdp\n"

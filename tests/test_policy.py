@@ -223,12 +223,13 @@ def test_select_action_queues_and_reset():
 
 def test_cfg_drops_the_weaker_modality_at_the_configured_rate():
     torch.manual_seed(0)
-    policy = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="cfg", cfg_drop_prob=0.2))
+    policy = FDPPolicy(tiny_config(priority="prop>env-state", phase="cfg", cfg_drop_prob=0.2))
     dropped = []
 
     def spy(module, args, kwargs, output):
         drop = args[1] if len(args) > 1 else kwargs.get("drop")
-        dropped.append(drop["observation.images.top"].float().mean().item())
+        assert set(drop) == {"observation.environment_state"}  # the de-prioritised group only
+        dropped.append(drop["observation.environment_state"].float().mean().item())
 
     policy.base.encoder.register_forward_hook(spy, with_kwargs=True)
     for _ in range(50):

@@ -11,6 +11,7 @@ import torch
 from lerobot_fdp.scripts.record import main
 
 
+@pytest.mark.slow  # records whole episodes into a dataset
 def test_record_metaworld_dataset_loads(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -30,6 +31,7 @@ def test_record_metaworld_dataset_loads(tmp_path):
     assert torch.isfinite(item["action"]).all()
 
 
+@pytest.mark.slow  # records whole episodes into a dataset
 def test_record_under_shift(tmp_path):
     out = tmp_path / "reach_color"
     assert main(["--env", "metaworld", "--task", "reach-v3", "--episodes", "1", "--cameras", "topview",
@@ -63,6 +65,7 @@ def test_existing_output_fails_and_is_untouched(tmp_path, capsys):
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
 
 
+@pytest.mark.slow  # records whole episodes into a dataset
 def test_record_until_a_number_of_successes(tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
