@@ -119,7 +119,7 @@ class FDPConfig(PreTrainedConfig):
         scheduler_warmup_steps: Learning-rate warm-up steps.
     """
 
-    # Inputs / outputs structure.
+    # Horizons.
     n_obs_steps: int | None = None
     horizon: int | None = None
     n_action_steps: int = 8
@@ -154,9 +154,9 @@ class FDPConfig(PreTrainedConfig):
     final_layer_init: str | None = None
 
     # Observation encoders: one untrained ResNet-18 per camera, one MLP per vector feature.
+    crop_shape: tuple[int, int] | None = None
     lowdim_hidden_dim: int | None = None
     lowdim_embed_dim: int | None = None
-    crop_shape: tuple[int, int] | None = None
 
     # Noise schedule: DDPM for training, DDIM for sampling (diffusers).
     num_train_timesteps: int | None = None
