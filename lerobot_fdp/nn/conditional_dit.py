@@ -46,6 +46,11 @@ class ConditionalDiT(nn.Module):
         return self.dit.embed_condition(self.encoder(observations, drop))
 
     def forward(
-        self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
+        self,
+        x: Tensor,
+        timesteps: Tensor,
+        cond: Tensor,
+        block_residuals: list[Tensor] | None = None,
+        modulations: list[Tensor] | None = None,
     ) -> Tensor:
-        return self.dit(x, timesteps, cond, block_residuals)  # (B, H, A)
+        return self.dit(x, timesteps, cond, block_residuals, modulations)  # (B, H, A)

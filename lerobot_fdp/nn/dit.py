@@ -81,7 +81,11 @@ class SelfAttention(nn.Module):
 
 
 class DiTBlock(nn.Module):
-    """Self-attention + MLP, both modulated and gated by the conditioning. (B, S, D), (B, D) -> (B, S, D)."""
+    """Self-attention + MLP, both modulated and gated by the conditioning. (B, S, D), (B, D) -> (B, S, D).
+
+    ``modulation(c)`` (B, 6D) may be computed ahead (for every DDIM step at once) and passed to
+    ``forward`` as ``modulation=``.
+    """
 
     def __init__(self, dim: int, n_heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
         super().__init__()
@@ -94,8 +98,9 @@ class DiTBlock(nn.Module):
         )
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
 
-    def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = self.modulation(c).chunk(6, dim=-1)  # 6 x (B, D)
+    def forward(self, x: Tensor, c: Tensor | None = None, modulation: Tensor | None = None) -> Tensor:
+        modulation = self.modulation(c) if modulation is None else modulation  # (B, 6D)
+        shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = modulation.chunk(6, dim=-1)  # 6 x (B, D)
         h = modulate(self.norm1(x), shift_attn, scale_attn)  # (B, S, D)
         x = x + gate_attn.unsqueeze(1) * self.attn(h)  # (B, S, D)
         h = modulate(self.norm2(x), shift_mlp, scale_mlp)  # (B, S, D)
@@ -111,8 +116,9 @@ class FinalLayer(nn.Module):
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
         self.linear = nn.Linear(dim, out_dim)
 
-    def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        shift, scale = self.modulation(c).chunk(2, dim=-1)  # 2 x (B, D)
+    def forward(self, x: Tensor, c: Tensor | None = None, modulation: Tensor | None = None) -> Tensor:
+        modulation = self.modulation(c) if modulation is None else modulation  # (B, 2D)
+        shift, scale = modulation.chunk(2, dim=-1)  # 2 x (B, D)
         return self.linear(modulate(self.norm(x), shift, scale))  # (B, S, out)
 
 
@@ -123,6 +129,11 @@ class ActionDiT(nn.Module):
     AdaLN, where ``cond = W y = embed_condition(y)`` is computed once per action chunk.
     ``block_residuals`` (one (B, H, D) tensor per block) are added to the block outputs: the hook
     for FDP's block-wise composition.
+
+    ``modulations(timesteps, cond)`` is every AdaLN modulation for given steps; sampling computes
+    them for all DDIM steps of a chunk in one batch and passes each step's to ``forward``, so the
+    modulation weights (a quarter of the network) are read once per chunk, not once per step:
+    at batch 1 on a CPU, sampling is bound by reading weights from memory.
     """
 
     def __init__(
@@ -164,13 +175,24 @@ class ActionDiT(nn.Module):
         """Observation encoding (B, C) -> its share of the AdaLN conditioning (B, D)."""
         return self.cond_embed(observations)
 
+    def modulations(self, timesteps: Tensor, cond: Tensor) -> list[Tensor]:
+        """AdaLN modulations of every block and the final layer: (N,), (N, D) -> n_layers x (N, 6D) + [(N, 2D)]."""
+        c = self.time_embed(timesteps) + cond  # (N, D)
+        return [block.modulation(c) for block in self.blocks] + [self.final.modulation(c)]
+
     def forward(
-        self, x: Tensor, timesteps: Tensor, cond: Tensor, block_residuals: list[Tensor] | None = None
+        self,
+        x: Tensor,
+        timesteps: Tensor,
+        cond: Tensor,
+        block_residuals: list[Tensor] | None = None,
+        modulations: list[Tensor] | None = None,
     ) -> Tensor:
-        c = self.time_embed(timesteps) + cond  # (B, D)
+        if modulations is None:
+            modulations = self.modulations(timesteps, cond)  # n_layers x (B, 6D) + [(B, 2D)]
         h = self.action_embed(x) + self.pos_embed  # (B, H, D)
         for index, block in enumerate(self.blocks):
-            h = block(h, c)  # (B, H, D)
+            h = block(h, modulation=modulations[index])  # (B, H, D)
             if block_residuals is not None:
                 h = h + block_residuals[index]  # (B, H, D)
-        return self.final(h, c)  # (B, H, A)
+        return self.final(h, modulation=modulations[-1])  # (B, H, A)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
@@ -15,6 +16,7 @@ COMPOSITIONS = ("blockwise", "output", "poco")
 ZERO_LAYERS = ("conv", "linear")
 FINAL_LAYER_INITS = ("gaussian", "zero")
 BASE_SELECTIONS = ("last", "validation")
+DTYPES = ("float32", "bfloat16", "float16")
 
 # The defaults of the fields the frozen base defines (the paper's DiT-S and noise schedule). A field
 # left unset (None) takes this value in the base and cfg phases, and the base checkpoint's value in
@@ -117,6 +119,15 @@ class FDPConfig(PreTrainedConfig):
         optimizer_grad_clip_norm: Gradient-norm clip.
         scheduler_name: diffusers' learning-rate schedule.
         scheduler_warmup_steps: Learning-rate warm-up steps.
+        dtype: Compute precision: ``float32``, or mixed precision ``bfloat16`` (CPU and CUDA) or
+            ``float16`` (CUDA). Weights, the EMA and the optimizer state stay float32; the networks
+            run under ``torch.autocast`` (``lerobot-train`` maps this field to accelerate's mixed
+            precision). ``--policy.use_amp=true`` with ``float32`` selects the device's autocast
+            dtype (bfloat16 on CPU, float16 on CUDA). bfloat16 pays off on CPUs with AMX or
+            AVX-512-BF16 and on recent GPUs; elsewhere it is emulated and slower.
+        compile_model: Compile the denoising step of ``predict_action_chunk`` with ``torch.compile``
+            (CUDA graphs on a GPU); the first chunk then pays the compile time. Set by
+            ``lerobot-rollout --use_torch_compile``.
     """
 
     # Horizons.
@@ -181,6 +192,10 @@ class FDPConfig(PreTrainedConfig):
     scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 500
 
+    # Precision and speed.
+    dtype: str = "float32"
+    compile_model: bool = False
+
     def __post_init__(self):
         """Validates; reads no file. The residual phase's base-defined fields are filled later."""
         super().__post_init__()
@@ -191,6 +206,7 @@ class FDPConfig(PreTrainedConfig):
         _check_choice("base_selection", self.base_selection, BASE_SELECTIONS)
         if self.final_layer_init is not None:
             _check_choice("final_layer_init", self.final_layer_init, FINAL_LAYER_INITS)
+        self._check_precision()
         if not 0.0 <= self.cfg_drop_prob < 1.0:
             raise ValueError(f"--policy.cfg_drop_prob={self.cfg_drop_prob} must be in [0, 1).")
         if self.phase == "residual":
@@ -209,6 +225,22 @@ class FDPConfig(PreTrainedConfig):
                     setattr(self, name, default)
         if not self.needs_base_architecture:
             self.check_architecture()
+
+    def _check_precision(self) -> None:
+        """``dtype`` against the device; ``use_amp`` (LeRobot's switch) selects the autocast default."""
+        _check_choice("dtype", self.dtype, DTYPES)
+        device_type = torch.device(self.device).type
+        if self.use_amp and self.dtype == "float32":
+            self.dtype = str(torch.get_autocast_dtype(device_type)).removeprefix("torch.")
+        if self.dtype == "float16" and device_type != "cuda":
+            raise ValueError(
+                f"--policy.dtype=float16 runs on CUDA only (--policy.device={self.device}); "
+                "use --policy.dtype=bfloat16 or float32."
+            )
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return getattr(torch, self.dtype)
 
     # --- derived ----------------------------------------------------------------------------
 

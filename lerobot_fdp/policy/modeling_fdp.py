@@ -6,7 +6,7 @@ Shapes: ``B`` batch, ``T = n_obs_steps``, ``H = horizon``, ``A`` action dim.
 from __future__ import annotations
 
 from collections import deque
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import torch
@@ -41,6 +41,7 @@ class FDPPolicy(PreTrainedPolicy):
         self._ema: EMAModel | None = None
         self._ema_active = False
         self._validation = ValidationLoss()
+        self._compiled_denoiser = None
 
         priority = config.resolved_priority
         features = config.input_features
@@ -124,8 +125,9 @@ class FDPPolicy(PreTrainedPolicy):
         else:  # lerobot-train's held-out evaluation (--dataset.eval_split): the same draws every round
             noise, timesteps = validation_draws(actions, self.config.num_train_timesteps, self._validation.batches)
         noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
-        predicted = self._training_noise(noisy_actions, timesteps, observations)
-        loss = F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2))
+        with self._autocast():
+            predicted = self._training_noise(noisy_actions, timesteps, observations)
+        loss = F.mse_loss(predicted.float(), noise, reduction="none").mean(dim=(1, 2))
         if not self.training:
             self._validation.add(loss.mean())
         return (loss.mean() if reduction == "mean" else loss), None
@@ -199,21 +201,26 @@ class FDPPolicy(PreTrainedPolicy):
         residual_context = None if self.residual is None else self.residual.encode(observations)
         return base_cond, residual_context
 
-    def _predicted_noise(self, x: Tensor, timesteps: Tensor, context) -> Tensor:
-        """The sampling rule of each method. (B, H, A) -> (B, H, A)."""
+    def _predicted_noise(self, x: Tensor, timesteps: Tensor, context, modulations: dict | None = None) -> Tensor:
+        """The sampling rule of each method. (B, H, A) -> (B, H, A). ``modulations``: this step's
+        precomputed AdaLN modulations (``_step_modulations``), else they are computed here."""
         config = self.config
         base_cond, other = context  # (B, D); residual context (B, S, D) or (B, D), cfg's (B, D)
+        base_mod, residual_mod = (modulations["base"], modulations["residual"]) if modulations else (None, None)
         if config.phase == "base":
-            return self.base(x, timesteps, base_cond)  # (B, H, A)
+            return self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
         if config.phase == "cfg":
-            both = self.base(torch.cat([x, x]), torch.cat([timesteps, timesteps]), torch.cat([base_cond, other]))  # (2B, H, A)
+            both = self.base(
+                torch.cat([x, x]), torch.cat([timesteps, timesteps]), torch.cat([base_cond, other]), modulations=base_mod
+            )  # (2B, H, A)
             full, prioritized = both.chunk(2)  # 2 x (B, H, A)
             return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized  # (B, H, A)
         if config.composition == "blockwise":
             block_residuals = self.residual(x, timesteps, other)  # n_layers x (B, H, D)
-            return self.base(x, timesteps, base_cond, block_residuals=block_residuals)  # (B, H, A)
+            return self.base(x, timesteps, base_cond, block_residuals=block_residuals, modulations=base_mod)  # (B, H, A)
         weight = config.poco_weight if config.composition == "poco" else 1.0
-        return self.base(x, timesteps, base_cond) + weight * self.residual(x, timesteps, other)  # (B, H, A)
+        eps_base = self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
+        return eps_base + weight * self.residual(x, timesteps, other, modulations=residual_mod)  # (B, H, A)
 
     def _training_noise(self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor]) -> Tensor:
         """The prediction the loss compares with the true noise. The frozen base has no trainable
@@ -231,15 +238,63 @@ class FDPPolicy(PreTrainedPolicy):
         return self._predicted_noise(x, timesteps, self._context(observations))
 
     def _sample(self, observations: dict[str, Tensor], noise: Tensor | None) -> Tensor:
-        """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A)."""
-        context = self._context(observations)
+        """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A).
+
+        Everything fixed within a chunk is computed once: the observation encodings and the AdaLN
+        modulations of the networks whose conditioning does not depend on the noisy actions, for
+        all DDIM steps in one batch. The chunk itself stays float32; the networks run in ``dtype``.
+        """
+        with self._autocast():
+            context = self._context(observations)
+            step_modulations = self._step_modulations(context)
         batch = context[0].shape[0]
         shape = (batch, self.config.horizon, self.config.action_feature.shape[0])
         x = noise if noise is not None else torch.randn(shape, device=context[0].device)
-        for t in self.sampler.timesteps:
+        denoise = self._denoiser()
+        for t, modulations in zip(self.sampler.timesteps, step_modulations, strict=True):
             timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
-            x = self.sampler.step(self._predicted_noise(x, timesteps, context), t, x).prev_sample
+            with self._autocast():
+                eps = denoise(x, timesteps, context, modulations)  # (B, H, A)
+            x = self.sampler.step(eps.float(), t, x).prev_sample  # (B, H, A), float32
         return x
+
+    def _step_modulations(self, context) -> list[dict[str, list[Tensor] | None]]:
+        """Per DDIM step, the AdaLN modulations of the base (and of an output/PoCo residual, whose
+        conditioning is fixed too), computed for every step at once: one matmul per layer reads its
+        weights once per chunk. The block-wise residual is conditioned on the noisy actions, so its
+        modulations are computed at each step."""
+        config = self.config
+        base_cond, other = context
+        steps = self.sampler.timesteps.to(base_cond.device)  # (S,)
+
+        def per_step(dit, cond: Tensor) -> list[list[Tensor]]:  # cond (N, D) -> S x [n_layers + 1 tensors]
+            rows = cond.shape[0]
+            modulations = dit.modulations(steps.repeat_interleave(rows), cond.repeat(len(steps), 1))  # (S*N, k) each
+            return [list(step) for step in zip(*(m.split(rows) for m in modulations), strict=True)]
+
+        base = per_step(self.base.dit, torch.cat([base_cond, other]) if config.phase == "cfg" else base_cond)
+        residual = [None] * len(steps)
+        if config.phase == "residual" and config.composition != "blockwise":
+            residual = per_step(self.residual.dit, other)
+        return [{"base": b, "residual": r} for b, r in zip(base, residual, strict=True)]
+
+    def _denoiser(self):
+        """``_predicted_noise``, compiled once with ``torch.compile`` when ``compile_model`` is set
+        (CUDA graphs on a GPU)."""
+        if not self.config.compile_model:
+            return self._predicted_noise
+        if self._compiled_denoiser is None:
+            mode = "reduce-overhead" if self.config.device.startswith("cuda") else None
+            self._compiled_denoiser = torch.compile(self._predicted_noise, mode=mode, dynamic=False)
+        return self._compiled_denoiser
+
+    def _autocast(self):
+        """Mixed precision in ``config.dtype`` (a no-op for float32). Inside lerobot-train, accelerate's
+        autocast for the same dtype is already active and this nests as a no-op."""
+        if self.config.dtype == "float32":
+            return nullcontext()
+        device_type = next(self.parameters()).device.type
+        return torch.autocast(device_type, dtype=self.config.torch_dtype)
 
     # --- inputs -----------------------------------------------------------------------------
 
