@@ -142,8 +142,9 @@ def random_batch(setting: str, batch_size: int, device: str, with_action: bool) 
     return {k: v.to(device) for k, v in batch.items()}
 
 
-def write_dataset(setting: str, root: Path, episodes: int = 4, frames: int = 120) -> Path:
-    """A LeRobotDataset of the setting's shapes (images stored in parquet, as the recorder writes)."""
+def write_dataset(setting: str, root: Path, episodes: int = 16, frames: int = 120) -> Path:
+    """A LeRobotDataset of the setting's shapes (images stored in parquet, as the recorder writes),
+    large enough (~30 batches of 64) that no epoch ends, and no loader restarts, while measuring."""
     keys = SETTINGS[setting][0]
     features = {"action": {"dtype": "float32", "shape": (ACTION,), "names": None}}
     for key in keys:
@@ -168,15 +169,17 @@ def write_dataset(setting: str, root: Path, episodes: int = 4, frames: int = 120
 
 
 class DataPath:
-    """What ``lerobot-train`` feeds a policy: the dataset with the policy's frame window, LeRobot's
-    ``DataLoader`` settings and the policy's preprocessor; an endless iterator of batches."""
+    """What ``lerobot-train`` feeds a policy: the dataset with the policies' frame window (2
+    observation steps, 16 actions: the same for every model here), LeRobot's ``DataLoader`` settings
+    (``spawn``ed persistent workers) and each policy's preprocessor; endless batches."""
 
-    def __init__(self, root: Path, model, args):
+    def __init__(self, root: Path, window_config, args):
         meta = LeRobotDataset("local/speed", root=root).meta
-        dataset = LeRobotDataset("local/speed", root=root, delta_timestamps=resolve_delta_timestamps(model.config, meta))
+        delta = resolve_delta_timestamps(window_config, meta)
         workers = args.num_workers
+        self.stats = meta.stats
         self.loader = torch.utils.data.DataLoader(
-            dataset,
+            LeRobotDataset("local/speed", root=root, delta_timestamps=delta),
             batch_size=args.train_batch,
             shuffle=True,
             num_workers=workers,
@@ -184,16 +187,21 @@ class DataPath:
             drop_last=True,
             prefetch_factor=args.prefetch_factor if workers else None,
             persistent_workers=workers > 0,
+            multiprocessing_context="spawn" if workers else None,
         )
-        self.preprocessor, _ = make_pre_post_processors(model.config, dataset_stats=meta.stats)
-        self._batches = iter(())
+        self._batches = iter(self.loader)  # starts the workers now, before the models exist
 
-    def next(self) -> dict[str, torch.Tensor]:
-        batch = next(self._batches, None)
-        if batch is None:
-            self._batches = iter(self.loader)
-            batch = next(self._batches)
-        return self.preprocessor(batch)
+    def batches_for(self, model):
+        preprocessor, _ = make_pre_post_processors(model.config, dataset_stats=self.stats)
+
+        def next_batch() -> dict[str, torch.Tensor]:
+            batch = next(self._batches, None)
+            if batch is None:
+                self._batches = iter(self.loader)
+                batch = next(self._batches)
+            return preprocessor(batch)
+
+        return next_batch
 
 
 def sync(device: str) -> None:
@@ -260,16 +268,19 @@ def median_ms(values: list[float]) -> float:
 def measure(setting: str, args, workdir: Path) -> str:
     torch.manual_seed(0)
     root = write_dataset(setting, workdir / f"data-{setting}")
-    models = build_models(setting, args, workdir / setting, LeRobotDataset("local/speed", root=root).meta.stats)
+    inputs, outputs = policy_features(setting)
+    path = DataPath(root, FDPConfig(input_features=inputs, output_features=outputs, device=args.device), args)
+    models = build_models(setting, args, workdir / setting, path.stats)
     observation = random_batch(setting, 1, args.device, with_action=False)
     ready = random_batch(setting, args.train_batch, args.device, with_action=True)
     optimizers = {
         name: torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4) for name, model in models.items()
     }
-    data = {name: DataPath(root, model, args) for name, model in models.items()}
+    data = {name: path.batches_for(model) for name, model in models.items()}
+    trained = args.train_precisions or args.precisions
     latency = {(name, dtype): [] for name in models for dtype in args.precisions}
-    compute = {(name, dtype): [] for name in models for dtype in args.precisions}
-    loaded = {(name, dtype): [] for name in models for dtype in args.precisions}
+    compute = {(name, dtype): [] for name in models for dtype in trained}
+    loaded = {(name, dtype): [] for name in models for dtype in trained}
     compile_s = {}
     for name, model in models.items():  # warm-up: first calls, compilation, data workers
         for dtype in args.precisions:
@@ -278,8 +289,9 @@ def measure(setting: str, args, workdir: Path) -> str:
                 chunk_latency(model, observation, args.device)
                 if "compiled" in name:
                     compile_s[name, dtype] = time.perf_counter() - start
-                train_throughput(model, lambda: ready, optimizers[name], 1, args.device)
-                train_throughput(model, data[name].next, optimizers[name], 1, args.device)
+                if dtype in trained:
+                    train_throughput(model, lambda: ready, optimizers[name], 1, args.device)
+                    train_throughput(model, data[name], optimizers[name], 1, args.device)
     for _ in range(args.repeats):  # interleaved so drift in machine load hits every model alike
         for (name, dtype), values in latency.items():
             with precision(models[name], dtype, args.device):
@@ -289,7 +301,7 @@ def measure(setting: str, args, workdir: Path) -> str:
             model = models[name]
             with precision(model, dtype, args.device):
                 values.append(train_throughput(model, lambda: ready, optimizers[name], args.train_steps, args.device))
-                loaded[name, dtype].append(train_throughput(model, data[name].next, optimizers[name], args.train_steps, args.device))
+                loaded[name, dtype].append(train_throughput(model, data[name], optimizers[name], args.train_steps, args.device))
     memory = {}
     for name, model in models.items():
         with precision(model, "float32", args.device):
@@ -298,6 +310,8 @@ def measure(setting: str, args, workdir: Path) -> str:
     ms = {key: median_ms(values) for key, values in latency.items()}
     fast = {key: statistics.median(values) for key, values in compute.items()}
     real = {key: statistics.median(values) for key, values in loaded.items()}
+    for key in latency.keys() - fast.keys():  # precisions whose training was not measured
+        fast[key] = real[key] = float("nan")
     params = {name: sum(p.numel() for p in m.parameters()) / 1e6 for name, m in models.items()}
     first = args.precisions[0]
     head = " | ".join(
@@ -311,12 +325,15 @@ def measure(setting: str, args, workdir: Path) -> str:
         f"| model | params (M) | {head} |",
         "|---|" + "---:|" * (head.count("|") + 2),
     ]
+    def number(value: float) -> str:
+        return "not run" if value != value else f"{value:.0f}"  # NaN: not measured (--train-precisions)
+
     for name in models:
         cells = [f"{params[name]:.1f}"]
         cells += [f"{ms[name, d]:.0f}" for d in args.precisions]
         cells += [f"{ms[name, first] / ms[REFERENCE, first]:.2f}x"]
-        cells += [f"{fast[name, d]:.0f}" for d in args.precisions]
-        cells += [f"{real[name, d]:.0f}" for d in args.precisions]
+        cells += [number(fast[name, d]) for d in args.precisions]
+        cells += [number(real[name, d]) for d in args.precisions]
         cells += [f"{real[name, first] / real[REFERENCE, first]:.2f}x", f"{memory[name]:.0f}"]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     for (name, dtype), seconds in compile_s.items():
@@ -351,6 +368,10 @@ def main() -> None:
     parser.add_argument("--num-workers", type=int, default=2, help="DataLoader workers (lerobot-train's --num_workers)")
     parser.add_argument("--prefetch-factor", type=int, default=4, help="lerobot-train's --prefetch_factor")
     parser.add_argument("--compile", action="store_true", help="add rows with --policy.compile_model=true")
+    parser.add_argument(
+        "--train-precisions", nargs="+", choices=list(PRECISIONS) + ["float16"],
+        help="precisions whose training throughput is measured (default: --precisions; emulated bf16 is slow)",
+    )
     args = parser.parse_args()
 
     print(
