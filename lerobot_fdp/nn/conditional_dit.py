@@ -45,12 +45,6 @@ class ConditionalDiT(nn.Module):
         """{key: (B, T, ...)} -> (B, C) -> (B, D)."""
         return self.dit.embed_condition(self.encoder(observations, drop))
 
-    def forward(
-        self,
-        x: Tensor,
-        timesteps: Tensor,
-        cond: Tensor,
-        block_residuals: list[Tensor] | None = None,
-        modulations: list[Tensor] | None = None,
-    ) -> Tensor:
-        return self.dit(x, timesteps, cond, block_residuals, modulations)  # (B, H, A)
+    def forward(self, x: Tensor, timesteps: Tensor, cond: Tensor, **dit_options) -> Tensor:
+        """``ActionDiT.forward`` (``block_residuals=``, ``modulations=``). (B, H, A), (B,), (B, D) -> (B, H, A)."""
+        return self.dit(x, timesteps, cond, **dit_options)  # (B, H, A)
