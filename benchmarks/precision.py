@@ -80,7 +80,7 @@ def main() -> None:
         )
         curves[dtype] = {"base": base, "residual": residual}
 
-    print(f"| phase | last loss float32 | last loss bfloat16 | bf16 / fp32 | mean absolute gap over the curve |")
+    print("| phase | last loss float32 | last loss bfloat16 | bf16 / fp32 | mean absolute gap over the curve |")
     print("|---|---:|---:|---:|---:|")
     for phase in ("base", "residual"):
         fp32, bf16 = curves["float32"][phase], curves["bfloat16"][phase]
