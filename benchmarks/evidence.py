@@ -31,17 +31,20 @@ import os
 import threading
 from pathlib import Path
 
-from benchmarks.report import markdown_table, plot, summarise
+from benchmarks.report import learning_curves, markdown_table, paired, paired_table, plot, summarise
 from benchmarks.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, file_lock
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
-BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps")
-KEY_FIELDS = ("task", "demos", "seed", "method", "priority", "shift")
+BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",
+                 "validation_episodes")
+BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None}  # rows published before the fields existed
+KEY_FIELDS = ("task", "placement", "demos", "seed", "method", "priority", "shift")
+KEY_DEFAULTS = {"placement": "default"}  # rows published before the field existed
 
 
 def row_key(row: dict) -> tuple:
     """What identifies a result: one evaluation of one trained unit."""
-    return tuple(row[name] for name in KEY_FIELDS)
+    return tuple(row.get(name, KEY_DEFAULTS.get(name)) for name in KEY_FIELDS)
 
 
 def root_lock(root: Path):
@@ -62,6 +65,19 @@ def merge_row(results_file: Path, row: dict) -> list[dict]:
     return rows
 
 
+def write_report(root: Path, results: list[dict]) -> None:
+    """``results.md`` (success per cell, then paired differences against DP-DiT) and ``results.png``."""
+    summary = summarise(results)
+    text = markdown_table(summary) + "\n"
+    comparisons = paired(results)
+    if comparisons:
+        text += ("\nPaired per-seed differences against DP-DiT (same seeds, same evaluation episodes), with "
+                 "a bootstrap 95% interval over seeds and episodes (`benchmarks/bootstrap.py`):\n\n")
+        text += paired_table(comparisons) + "\n"
+    (root / "results.md").write_text(text)
+    plot(summary, root / "results.png", learning_curves(results))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, default=Path("runs/evidence"))
@@ -69,6 +85,7 @@ def main() -> None:
     parser.add_argument("--task", default="door")
     parser.add_argument("--cameras", default="", help="comma-separated cameras; empty: low-dimensional")
     parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--placement", default="default", help="object/goal range: narrow | default | wide | a factor")
     parser.add_argument("--demos", type=int, nargs="+", default=[10, 25])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
@@ -89,6 +106,12 @@ def main() -> None:
         "--num-workers", type=int, default=None,
         help=f"data loader workers per run (default: {Budget.num_workers} with --jobs 1, else 0: one core per run)",
     )
+    parser.add_argument(
+        "--checkpoints", type=int, default=0,
+        help="checkpoints per trained policy evaluated on validation seeds to choose the one tested (0: the last)",
+    )
+    parser.add_argument("--validation-episodes", type=int, default=Budget.validation_episodes,
+                        help="episodes per checkpoint on the validation seeds (from env seed 5000)")
     parser.add_argument("--jobs", type=int, default=1, help="trainings/evaluations run at once (one core each)")
     args = parser.parse_args()
 
@@ -106,15 +129,20 @@ def main() -> None:
         warmup_steps=args.warmup,
         num_workers=num_workers,
         device=args.device,
+        checkpoints=args.checkpoints,
+        validation_episodes=args.validation_episodes,
     )
     runner = Runner(args.root, budget)
-    task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length)
+    task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length,
+                args.placement)
     results_file = args.root / "results.json"
     results = json.loads(results_file.read_text()) if results_file.exists() else []
     done = {row_key(r) for r in results}
     setting = {name: getattr(budget, name) for name in BUDGET_FIELDS}
+    if not budget.checkpoints:
+        setting["validation_episodes"] = None  # no checkpoint selection: no validation episodes
     for row in results:
-        held = {name: row.get(name) for name in BUDGET_FIELDS}
+        held = {name: row.get(name, BUDGET_DEFAULTS.get(name)) for name in BUDGET_FIELDS}
         if held != setting:
             parser.error(f"{results_file} holds results trained with {held}; this run asks for {setting}. "
                          "One root holds one budget: pass another --root.")
@@ -122,7 +150,7 @@ def main() -> None:
     lock = threading.Lock()
 
     def record_result(demos, seed, method, priority, shift, checkpoint, run_dir):
-        key = (task.name, demos, seed, method, priority, shift)
+        key = (task.name, task.placement, demos, seed, method, priority, shift)
         if key in done:
             return
         out = run_dir / "eval" / f"{method}-{priority.replace('>', '_gt_') or 'joint'}-{shift}"
@@ -131,13 +159,16 @@ def main() -> None:
         eval_s = json.loads((out / "wall_time.json").read_text())["eval_s"]
         row = dict(zip(KEY_FIELDS, key, strict=True))
         row |= {"success": overall["pc_success"], "episodes": overall["n_episodes"], "train_s": train_s, "eval_s": eval_s}
+        row["successes"] = [int(s) for s in overall["successes"]]  # per episode, env seeds from --test seed
+        selection = checkpoint.parent.parent.parent / "selection.json"
+        if selection.exists():
+            chosen = json.loads(selection.read_text())
+            row |= {"chosen_step": int(chosen["chosen"]), "curve": chosen["curve"]}
         row |= setting
         with lock, root_lock(args.root):
             results[:] = merge_row(results_file, row)
             done.update(map(row_key, results))  # other runners' rows count as done too
-            summary = summarise(results)
-            (args.root / "results.md").write_text(markdown_table(summary) + "\n")
-            plot(summary, args.root / "results.png")
+            write_report(args.root, results)
         print(f"{key}: {overall['pc_success']:.1f}% success", flush=True)
 
     def run_unit(demos: int, seed: int, method: str, priority: str) -> None:
@@ -145,7 +176,7 @@ def main() -> None:
         adapted = args.adapt and method in ("dp_dit", "fdp_blockwise")
         wanted = [(method, shift) for shift in args.shifts]
         wanted += [(f"{method}_adapted", shift) for shift in args.shifts if adapted and shift != "none"]
-        if all((task.name, demos, seed, name, priority, shift) in done for name, shift in wanted):
+        if all((task.name, task.placement, demos, seed, name, priority, shift) in done for name, shift in wanted):
             return  # published already (results.json is kept in git; runs/ need not be)
         data = runner.record(task, demos, seed)
         run_dir = args.root / task.folder / f"{demos}demos" / f"seed{seed}"

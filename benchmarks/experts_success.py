@@ -2,6 +2,7 @@
 
     python -m benchmarks.experts_success --env adroit --task door --episodes 50 [--seed 0] [-v]
     python -m benchmarks.experts_success --env metaworld --task all --episodes 20   # all 50 v3 tasks
+    python -m benchmarks.experts_success --env metaworld --task push-v3 --placement wide
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def main() -> None:
     p.add_argument("--task", default="door")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--placement", default="default", help="narrow | default | wide | a factor")
     p.add_argument("-v", "--verbose", action="store_true", help="one line per episode")
     args = p.parse_args()
     if args.task == "all":
@@ -45,7 +47,7 @@ def success_rate(args: argparse.Namespace, task: str) -> float:
             from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
         else:
             from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
-        env = Env(task=task, max_episode_steps=SUITES[args.env][3])
+        env = Env(task=task, max_episode_steps=SUITES[args.env][3], placement=args.placement)
     expert = make_expert(args.env, task)
     n_ok, t0 = 0, time.time()
     for seed in range(args.seed, args.seed + args.episodes):
@@ -60,7 +62,7 @@ def success_rate(args: argparse.Namespace, task: str) -> float:
             extra = expert.debug(env) if hasattr(expert, "debug") else ""
             print(f"seed {seed}: success={info['is_success']} {extra}", flush=True)
     dt = time.time() - t0
-    print(f"{args.env}/{task}: success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "
+    print(f"{args.env}/{task} ({args.placement} placement): success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "
           f"({dt / args.episodes:.2f} s/episode)", flush=True)
     env.close()
     return n_ok / args.episodes

@@ -79,6 +79,14 @@ class Budget:
     lr: float = 1e-4  # the paper's AdamW learning rate; the same for every method
     warmup_steps: int = 500
     validation_every: int = 0  # base runs: validate and checkpoint every N steps (0: steps // 4)
+    # Checkpoint selection of the trained policies (FDP bases are chosen by validation loss instead):
+    # ``checkpoints`` evenly spaced checkpoints, each evaluated on ``validation_episodes`` episodes of
+    # the default scene from env seed ``validation_seed`` (disjoint from the test seeds, which start at
+    # ``test_seed``); the one with the highest success is tested (ties: the later step). 0: the last one.
+    checkpoints: int = 0
+    validation_episodes: int = 20
+    validation_seed: int = 5000
+    test_seed: int = 1000  # lerobot-eval's default
     num_workers: int = 2  # data loading dominates small models' steps on CPU
     device: str = "cpu"  # --policy.device of every training and evaluation (e.g. "cuda")
 
@@ -102,12 +110,15 @@ class Task:
     image_size: int = 64
     priorities: tuple[str, ...] = ("prop>env-state", "env-state>prop")
     episode_length: int = 0  # 0: the suite's default
+    placement: str = "default"  # --env.placement of the recorder and of lerobot-eval alike
 
     @property
     def folder(self) -> str:
-        """Run folder name: what the recorded data depends on (task, cameras, image size, length)."""
+        """Run folder name: what the recorded data depends on (task, cameras, image size, length, placement)."""
         cameras = f"-{self.cameras.replace(',', '+')}{self.image_size}" if self.cameras else "-lowdim"
-        return f"{self.name}{cameras}" + (f"-len{self.episode_length}" if self.episode_length else "")
+        length = f"-len{self.episode_length}" if self.episode_length else ""
+        placement = f"-{self.placement}" if self.placement != "default" else ""
+        return f"{self.name}{cameras}{length}{placement}"
 
     @property
     def env_type(self) -> str:
@@ -128,6 +139,9 @@ class Runner:
     root: Path
     budget: Budget = field(default_factory=Budget)
     verbose: bool = True
+    # Called with (step label, line) for every line a step prints (lerobot-train's and lerobot-eval's
+    # progress bars included); None: the output only goes to the step's log.
+    progress: Callable[[str, str], None] | None = None
     _locks: dict[Path, threading.Lock] = field(default_factory=dict, repr=False)
     _locks_guard: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _steps: set[subprocess.Popen] = field(default_factory=set, repr=False)  # the commands running now
@@ -152,6 +166,7 @@ class Runner:
             *("--env", task.env, "--task", task.name, "--successes", str(episodes)),
             *("--image-size", str(task.image_size), "--seed", str(100_000 * (seed + 1))),
             *("--shift", shift, "--output", str(out), "--repo-id", f"local/{task.name}"),
+            *("--placement", task.placement),
         ]
         if task.cameras:
             command += ["--cameras", task.cameras]
@@ -182,13 +197,19 @@ class Runner:
             return checkpoint
         steps = steps or self.budget.steps
         every = self.budget.validation_every or max(steps // 4, 1)
+        if validated:
+            save_every = every
+        elif self.budget.checkpoints and steps == self.budget.steps:  # a policy whose checkpoint is selected
+            save_every = max(steps // self.budget.checkpoints, 1)
+        else:
+            save_every = steps
         command = [
             str(BIN / "lerobot-train"),
             f"--dataset.repo_id=local/{task.name}",
             f"--dataset.root={data}",
             f"--steps={steps}",
             f"--batch_size={self.budget.batch_size}",
-            f"--save_freq={every if validated else steps}",
+            f"--save_freq={save_every}",
             "--log_freq=100",
             f"--num_workers={self.budget.num_workers}",
             "--wandb.enable=false",
@@ -204,15 +225,26 @@ class Runner:
         (run / "wall_time.json").write_text(json.dumps({"train_s": time.time() - started}))
         return checkpoint
 
-    def evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str = "none") -> dict:
-        """Evaluate ``checkpoint`` into ``out`` once and return LeRobot's overall metrics."""
+    def evaluate(
+        self, task: Task, checkpoint: Path, out: Path, shift: str = "none", episodes: int | None = None,
+        seed: int | None = None,
+    ) -> dict:
+        """Evaluate ``checkpoint`` into ``out`` once (``episodes`` from env seed ``seed``; default: the
+        budget's test episodes and seeds) and return LeRobot's overall metrics plus ``successes``,
+        the per-episode outcomes in seed order."""
         with self._hold(out):
-            return self._evaluate(task, checkpoint, out, shift)
+            return self._evaluate(task, checkpoint, out, shift, episodes or self.budget.eval_episodes,
+                                  self.budget.test_seed if seed is None else seed)
 
-    def _evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str) -> dict:
+    def _evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int) -> dict:
         info = out / "eval_info.json"
-        if info.exists():
-            return json.loads(info.read_text())["overall"]
+        if not info.exists():
+            self._run_eval(task, checkpoint, out, shift, episodes, seed)
+        eval_info = json.loads(info.read_text())
+        successes = [bool(s) for t in eval_info.get("per_task", []) for s in t["metrics"]["successes"]]
+        return {**eval_info["overall"], "successes": successes}
+
+    def _run_eval(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int) -> None:
         command = [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
@@ -221,10 +253,12 @@ class Runner:
             f"--env.task={task.name}",
             f"--env.image_size={task.image_size}",
             f"--env.shift={shift}",
+            f"--env.placement={task.placement}",
             "--env.render_size=48",  # lerobot-eval renders videos of 10 episodes every step: keep them small
-            f"--eval.n_episodes={self.budget.eval_episodes}",
-            f"--eval.batch_size={self.budget.eval_batch}",
+            f"--eval.n_episodes={episodes}",
+            f"--eval.batch_size={min(self.budget.eval_batch, episodes)}",
             "--eval.use_async_envs=false",
+            f"--seed={seed}",
             f"--output_dir={out}",
         ]
         if task.cameras:
@@ -233,24 +267,53 @@ class Runner:
             command.append(f"--env.episode_length={task.episode_length}")
         started = time.time()
         self._run(command, out.parent / f"{out.name}.eval.log", out)
-        overall = json.loads(info.read_text())["overall"]
         (out / "wall_time.json").write_text(json.dumps({"eval_s": time.time() - started}))
-        return overall
+
+    def select_checkpoint(self, task: Task, run: Path) -> Path:
+        """The checkpoint of ``run`` to test, by the rule fixed in ``Budget`` (``checkpoints``): every
+        saved checkpoint is evaluated on the validation seeds of the default scene and the one with the
+        highest success wins, ties going to the later step. Writes ``<run>/selection.json`` (the rule,
+        the learning curve, the chosen step) and returns the chosen ``pretrained_model`` folder."""
+        last = run / "checkpoints" / "last" / "pretrained_model"
+        if not self.budget.checkpoints:
+            return last
+        selection = run / "selection.json"
+        if selection.exists():
+            return run / "checkpoints" / json.loads(selection.read_text())["chosen"] / "pretrained_model"
+        curve = []
+        for folder in sorted(p for p in (run / "checkpoints").iterdir() if p.name.isdigit()):
+            overall = self.evaluate(
+                task, folder / "pretrained_model", run / "validation" / folder.name, "none",
+                self.budget.validation_episodes, self.budget.validation_seed,
+            )
+            curve.append({"step": int(folder.name), "checkpoint": folder.name, "success": overall["pc_success"]})
+        best = max(curve, key=lambda point: (point["success"], point["step"]))
+        rule = (f"highest success over {self.budget.validation_episodes} default-scene episodes from env seed "
+                f"{self.budget.validation_seed}; ties: the later step")
+        partial = selection.with_suffix(".json.partial")
+        partial.write_text(json.dumps({"rule": rule, "curve": curve, "chosen": best["checkpoint"]}, indent=1))
+        os.replace(partial, selection)
+        return run / "checkpoints" / best["checkpoint"] / "pretrained_model"
 
     # --- methods ----------------------------------------------------------------------------
 
     def train_method(self, task: Task, data: Path, run_dir: Path, method: str, priority: str) -> Path:
         """Train ``method`` (FDP and PoCo reuse the base run of their priority) and return its checkpoint."""
+        run, flags = self._method_run(task, data, run_dir, method, priority)
+        self.train(task, data, run, flags)
+        with self._hold(run / "validation"):
+            return self.select_checkpoint(task, run)
+
+    def _method_run(self, task: Task, data: Path, run_dir: Path, method: str, priority: str) -> tuple[Path, list[str]]:
+        """The run folder and ``lerobot-train`` flags of ``method`` (training the FDP/PoCo base first)."""
         budget = self.budget.fdp_flags()
         if method == "dp_dit":
-            flags = ["--policy.type=fdp", f"--policy.priority={joint_order(priority)}", *budget]
-            return self.train(task, data, run_dir / "dp_dit", flags)
+            return run_dir / "dp_dit", ["--policy.type=fdp", f"--policy.priority={joint_order(priority)}", *budget]
         if method == "diffusion":
-            return self.train(task, data, run_dir / "diffusion", self.diffusion_flags())
+            return run_dir / "diffusion", self.diffusion_flags()
         tag = priority.replace(">", "_gt_").replace(",", "+")
         if method == "cfg":
-            flags = ["--policy.type=fdp", f"--policy.priority={priority}", "--policy.phase=cfg", *budget]
-            return self.train(task, data, run_dir / f"cfg-{tag}", flags)
+            return run_dir / f"cfg-{tag}", ["--policy.type=fdp", f"--policy.priority={priority}", "--policy.phase=cfg", *budget]
         base_run = run_dir / f"base-{tag}"
         self.train(task, data, base_run, ["--policy.type=fdp", f"--policy.priority={priority}", *budget], validated=True)
         composition = {"poco": "poco", "fdp_output": "output", "fdp_blockwise": "blockwise"}[method]
@@ -263,7 +326,7 @@ class Runner:
             "--policy.base_selection=validation",
             *self.budget.optimizer_flags(),
         ]
-        return self.train(task, data, run_dir / f"{method}-{tag}", flags)
+        return run_dir / f"{method}-{tag}", flags
 
     def adapt(self, task: Task, checkpoint: Path, data: Path, run: Path, method: str) -> Path:
         """Few-shot adaptation on shifted demos: FDP fine-tunes only its residual (the base stays
@@ -327,16 +390,23 @@ class Runner:
         log.parent.mkdir(parents=True, exist_ok=True)
         if self.verbose:
             print(f"$ {' '.join(command)}", flush=True)
-        with open(log, "w") as handle:
+        with open(log, "wb") as handle:
             with self._locks_guard:  # stop() either sees this step or it never starts
                 if self._stopped.is_set():
                     raise RuntimeError(f"The runner was stopped: {output} is not started.")
                 step = subprocess.Popen(
-                    command, stdout=handle, stderr=subprocess.STDOUT, env=ENV, process_group=0
+                    command, stdout=subprocess.PIPE if self.progress else handle, stderr=subprocess.STDOUT,
+                    env=ENV, process_group=0,
                 )
                 self._steps.add(step)
+            relay = None
+            if self.progress:
+                relay = threading.Thread(target=self._relay, args=(step.stdout, handle, output.name), daemon=True)
+                relay.start()
             try:
                 returncode = step.wait()
+                if relay:
+                    relay.join()
             except BaseException:  # Ctrl-C while this thread waits: the step must not outlive the runner
                 _stop_group(step)
                 raise
@@ -346,6 +416,18 @@ class Runner:
         if returncode != 0:
             tail = log.read_text()[-2500:]
             raise RuntimeError(f"Command failed ({returncode}), log {log}:\n{tail}")
+
+    def _relay(self, stream, log, label: str) -> None:
+        """Copy a step's output into its log and hand each line (``\\r``-ended progress-bar updates
+        included) to ``progress``."""
+        pending = b""
+        while chunk := stream.read1(65536):
+            log.write(chunk)
+            log.flush()
+            *lines, pending = (pending + chunk).replace(b"\r", b"\n").split(b"\n")
+            for line in lines:
+                if line.strip():
+                    self.progress(label, line.decode(errors="replace"))
 
     def stop(self) -> None:
         """Stop every running step with its process group and start no more."""

@@ -1,12 +1,20 @@
-"""The main demo, end to end on the CPU: record Adroit Door demonstrations with the scripted
-expert, train FDP (``prop>vision``: a proprioception base, then a block-wise vision residual) and
-the DP-DiT baseline with ``lerobot-train``, evaluate the FDP base, FDP and DP-DiT with
-``lerobot-eval`` on the default scene and under a visual shift, and print a success table.
+"""The main demo, end to end on the CPU: record Metaworld push demonstrations with the scripted
+expert (puck and goal in a narrow placement range, one 64x64 camera), train FDP ``prop>vision`` (a
+proprioception base, then a block-wise vision residual over the frozen base) and the DP-DiT
+baseline with ``lerobot-train``, evaluate the FDP base alone, FDP and DP-DiT with ``lerobot-eval``
+on the default scene and under camera occlusion, and print a success table.
 
-    ./demo.sh                      # the defaults below (runtime: see the README)
-    ./demo.sh --demos 10 --steps 300 --episodes 4   # a quick look
+Why this task: the paper finds that prioritising proprioception pays when the objects' placement
+range is small and the motions repetitive, and that the prop-first factorisation keeps working when
+the camera is disturbed. ``--placement narrow`` (a quarter of push-v3's range) is that regime, and
+it is learnable within the demo's budget on two CPU cores.
 
-``demo.sh`` runs it as a module from the repository root (``python -m examples.demo``), where the
+    ./demo.sh                                  # the defaults below (runtime: see the README)
+    ./demo.sh --steps 200 --episodes 4         # a quick look at the pipeline
+
+Progress (recording, each training with its loss and the time left, each evaluation) is printed as
+it goes; every command's full output is in the ``.log`` file beside its run folder under ``--root``.
+``demo.sh`` runs this as a module from the repository root (``python -m examples.demo``), where the
 ``benchmarks`` package it imports the runner from is importable.
 """
 
@@ -15,60 +23,97 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import time
 from pathlib import Path
 
-# The demo's heaviest step (DP-DiT's ResNet) is compute-bound: use every core for it.
+# Two intra-op threads per step: the demo runs one training or evaluation at a time.
 os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
 
 from benchmarks.runner import LABELS, Budget, Runner, Task  # noqa: E402
+
+PROGRESS_BAR = re.compile(r"(\d+)/(\d+) \[([\d:]+)<([\d:?]+)")  # tqdm: "n/total [elapsed<left"
+TRAIN_LOSS = re.compile(r"step:\S+ .*loss:([\d.]+)")  # lerobot-train's log line
+
+
+class ProgressPrinter:
+    """Turns the steps' output into a few lines: one per 20% of a progress bar, with the latest loss."""
+
+    def __init__(self, every_percent: int = 20):
+        self.every = every_percent
+        self.shown: dict[str, int] = {}
+        self.loss: dict[str, str] = {}
+
+    def __call__(self, label: str, line: str) -> None:
+        if loss := TRAIN_LOSS.search(line):
+            self.loss[label] = loss.group(1)
+        bar = PROGRESS_BAR.search(line)
+        if not bar:
+            return
+        done, total, elapsed, left = bar.groups()
+        percent = 100 * int(done) // max(int(total), 1)
+        mark = percent // self.every * self.every
+        if mark <= self.shown.get(label, -1):
+            return
+        self.shown[label] = mark
+        loss = f", loss {self.loss[label]}" if label in self.loss else ""
+        unit = "steps" if "Training" in line else "batches"
+        print(f"      {label}: {done}/{total} {unit}{loss}, {elapsed} elapsed, ~{left} left", flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, default=Path("runs/demo"))
-    parser.add_argument("--env", default="adroit", choices=("adroit", "metaworld"))
-    parser.add_argument("--task", default="door")
-    parser.add_argument("--camera", default="top")
+    parser.add_argument("--env", default="metaworld", choices=("adroit", "metaworld"))
+    parser.add_argument("--task", default="push-v3")
+    parser.add_argument("--placement", default="narrow", help="narrow | default | wide | a factor")
+    parser.add_argument("--camera", default="corner2")
     parser.add_argument("--demos", type=int, default=25)
-    parser.add_argument("--steps", type=int, default=600)
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--shift", default="occlusion", choices=("color", "distractor", "occlusion"))
     args = parser.parse_args()
 
     started = time.time()
-    budget = Budget(steps=args.steps, batch_size=32, dim_model=128, n_layers=4, n_heads=4,
-                    eval_episodes=args.episodes, eval_batch=min(args.episodes, 5), num_workers=0)
-    runner = Runner(args.root, budget)
+    budget = Budget(steps=args.steps, batch_size=32, dim_model=128, n_layers=4, n_heads=4, lr=5e-4,
+                    warmup_steps=min(50, args.steps // 5), eval_episodes=args.episodes,
+                    eval_batch=min(args.episodes, 10), num_workers=2)
+    runner = Runner(args.root, budget, verbose=False, progress=ProgressPrinter())
     priority = "prop>vision"
-    task = Task(args.env, args.task, cameras=args.camera, image_size=64, priorities=(priority,))
+    task = Task(args.env, args.task, cameras=args.camera, image_size=64, priorities=(priority,),
+                placement=args.placement)
 
-    print(f"[1/3] recording {args.demos} {args.task} demonstrations with the scripted expert", flush=True)
+    def phase(text: str) -> None:
+        print(f"[{(time.time() - started) / 60:4.1f} min] {text}", flush=True)
+
+    phase(f"recording {args.demos} {args.task} demonstrations ({args.placement} placement) with the scripted expert")
     data = runner.record(task, args.demos, seed=0)
+    frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     run_dir = args.root / task.folder / f"{args.demos}demos" / "seed0"
 
-    print(f"[2/3] training DP-DiT and FDP ({priority}), {args.steps} steps each network", flush=True)
-    checkpoints = {
-        "dp_dit": runner.train_method(task, data, run_dir, "dp_dit", priority),
-        "fdp_blockwise": runner.train_method(task, data, run_dir, "fdp_blockwise", priority),
-    }
+    phase(f"training DP-DiT (prop + vision jointly), {args.steps} steps at batch 32 over {frames} frames")
+    checkpoints = {"dp_dit": runner.train_method(task, data, run_dir, "dp_dit", priority)}
+    phase(f"training FDP {priority}: the proprioception base, then the vision residual over it ({args.steps} steps each)")
+    checkpoints["fdp_blockwise"] = runner.train_method(task, data, run_dir, "fdp_blockwise", priority)
     fdp_config = json.loads((checkpoints["fdp_blockwise"] / "config.json").read_text())
     checkpoints = {"fdp_base": Path(fdp_config["base_source"]), **checkpoints}
 
-    print(f"[3/3] evaluating with lerobot-eval: {args.episodes} episodes per policy and scene", flush=True)
-    rows = []
-    for name, checkpoint in checkpoints.items():
-        for shift in ("none", args.shift):
+    rows = {}
+    for shift in ("none", args.shift):
+        for name, checkpoint in checkpoints.items():
+            phase(f"lerobot-eval: {name} on the {'default scene' if shift == 'none' else shift + ' shift'}, "
+                  f"{args.episodes} episodes")
             overall = runner.evaluate(task, checkpoint, run_dir / "eval" / f"{name}-{shift}", shift)
-            rows.append((name, shift, overall["pc_success"]))
+            rows[name, shift] = overall["pc_success"]
+            print(f"      {name}, {shift}: {overall['pc_success']:.0f}% success", flush=True)
 
-    labels = {**LABELS, "fdp_base": "FDP base (prop only)", "fdp_blockwise": f"FDP blockwise ({priority})"}
-    print(f"\n{args.env} {args.task}, {args.demos} demos, {args.episodes} episodes per cell (lerobot-eval seeds from 1000)")
+    labels = {**LABELS, "fdp_base": "FDP base alone (prop only)", "fdp_blockwise": f"FDP blockwise ({priority})"}
+    print(f"\n{args.env} {args.task}, {args.placement} placement, {args.demos} demos, {args.steps} steps per network, "
+          f"{args.episodes} lerobot-eval episodes per cell (env seeds from {budget.test_seed})")
     print(f"| policy | default scene | {args.shift} |\n|---|---:|---:|")
     for name in checkpoints:
-        cells = [f"{success:.0f}%" for n, _, success in rows if n == name]
-        print(f"| {labels[name]} | {' | '.join(cells)} |")
-    print(f"\nTotal wall time: {(time.time() - started) / 60:.1f} min; runs under {args.root}/")
+        print(f"| {labels[name]} | {rows[name, 'none']:.0f}% | {rows[name, args.shift]:.0f}% |")
+    print(f"\nTotal wall time: {(time.time() - started) / 60:.1f} min; runs and logs under {args.root}/")
 
 
 if __name__ == "__main__":

@@ -284,3 +284,102 @@ def test_episode_stats_over_seeds_merge_only_runs_that_differ_in_their_seed():
         ("r/25demos/seed*/eval/dp_dit-joint-none",
          {"seeds": "1", "episodes": "50", "success %": "40.0 ± 0.0", "mean return": "80.0 ± 0.0"}),
     ]
+
+
+def _fake_steps(successes_by_checkpoint: dict[str, list[int]], commands: list):
+    """A ``Runner._run`` stand-in: lerobot-train writes numbered checkpoints, lerobot-eval writes an
+    ``eval_info.json`` whose per-episode successes depend on the checkpoint evaluated."""
+
+    def run(self, command, log, output):
+        commands.append(command)
+        output.mkdir(parents=True, exist_ok=True)
+        if Path(command[0]).name == "lerobot-train":
+            for name in (*successes_by_checkpoint, "last"):
+                (output / "checkpoints" / name / "pretrained_model").mkdir(parents=True)
+            return
+        path = next(flag for flag in command if flag.startswith("--policy.path=")).split("=", 1)[1]
+        outcomes = successes_by_checkpoint.get(Path(path).parent.name, [1, 1, 1, 1])
+        (output / "eval_info.json").write_text(json.dumps({
+            "overall": {"pc_success": 100 * sum(outcomes) / len(outcomes), "n_episodes": len(outcomes)},
+            "per_task": [{"metrics": {"successes": outcomes}}],
+        }))
+
+    return run
+
+
+def test_the_tested_checkpoint_is_the_best_on_validation_seeds_and_ties_go_to_the_later_step(tmp_path, monkeypatch):
+    commands = []
+    curve = {"000250": [0, 0, 0, 1], "000500": [1, 1, 0, 0], "000750": [0, 1, 1, 0], "001000": [0, 0, 0, 0]}
+    monkeypatch.setattr(Runner, "_run", _fake_steps(curve, commands))
+    budget = Budget(steps=1000, checkpoints=4, validation_episodes=4, validation_seed=5000)
+    runner = Runner(tmp_path, budget, verbose=False)
+    task = Task("metaworld", "push-v3", placement="narrow")
+    checkpoint = runner.train_method(task, tmp_path / "data", tmp_path / "seed0", "dp_dit", "prop>env-state")
+    assert checkpoint == tmp_path / "seed0" / "dp_dit" / "checkpoints" / "000750" / "pretrained_model"
+    selection = json.loads((tmp_path / "seed0" / "dp_dit" / "selection.json").read_text())
+    assert [(p["step"], p["success"]) for p in selection["curve"]] == [(250, 25.0), (500, 50.0), (750, 50.0), (1000, 0.0)]
+    train, *validations = commands
+    assert "--save_freq=250" in train and len(validations) == 4
+    assert all("--seed=5000" in c and "--eval.n_episodes=4" in c and "--env.shift=none" in c for c in validations)
+    assert all("--env.placement=narrow" in c for c in validations)
+    # the test episodes come from the test seeds, never the validation ones; nothing is evaluated twice
+    result = runner.evaluate(task, checkpoint, tmp_path / "test")
+    assert "--seed=1000" in commands[-1] and result["successes"] == [False, True, True, False]
+    assert runner.train_method(task, tmp_path / "data", tmp_path / "seed0", "dp_dit", "prop>env-state") == checkpoint
+    assert len(commands) == 6
+
+
+def test_without_checkpoint_selection_the_last_checkpoint_is_tested_and_saved_once(tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(Runner, "_run", _fake_steps({}, commands))
+    runner = Runner(tmp_path, Budget(steps=1000), verbose=False)
+    checkpoint = runner.train_method(Task("adroit", "door"), tmp_path / "data", tmp_path / "s", "dp_dit", "prop>env-state")
+    assert checkpoint.parent.name == "last" and "--save_freq=1000" in commands[0] and len(commands) == 1
+
+
+def test_the_recorder_and_the_evaluation_get_the_same_placement(tmp_path, monkeypatch):
+    commands = []
+
+    def run(self, command, log, output):
+        commands.append(command)
+        (output / "meta").mkdir(parents=True, exist_ok=True)
+        (output / "meta" / "info.json").write_text(json.dumps({"total_episodes": 3}))
+        (output / "eval_info.json").write_text('{"overall": {"pc_success": 0.0}}')
+
+    monkeypatch.setattr(Runner, "_run", run)
+    runner = Runner(tmp_path, verbose=False)
+    task = Task("metaworld", "push-v3", cameras="corner2", placement="wide")
+    data = runner.record(task, 3, seed=0)
+    runner.evaluate(task, tmp_path / "ckpt", tmp_path / "eval", "occlusion")
+    assert "push-v3-corner264-wide" in str(data)
+    record_cmd, eval_cmd = commands
+    assert record_cmd[record_cmd.index("--placement") + 1] == "wide" and "--env.placement=wide" in eval_cmd
+
+
+@pytest.mark.slow  # a subprocess
+def test_progress_gets_every_line_and_the_log_every_byte(tmp_path):
+    lines = []
+    runner = Runner(tmp_path, verbose=False, progress=lambda label, line: lines.append((label, line)))
+    script = "import sys; sys.stdout.write('Training: 1/4 [00:01<00:03]\\rTraining: 2/4 [00:02<00:02]\\nstep:2 loss:0.5\\n')"
+    runner._run([sys.executable, "-c", script], tmp_path / "step.log", tmp_path / "step")
+    assert lines == [("step", "Training: 1/4 [00:01<00:03]"), ("step", "Training: 2/4 [00:02<00:02]"),
+                     ("step", "step:2 loss:0.5")]
+    assert (tmp_path / "step.log").read_bytes() == b"Training: 1/4 [00:01<00:03]\rTraining: 2/4 [00:02<00:02]\nstep:2 loss:0.5\n"
+
+
+def test_demo_progress_prints_a_line_per_fifth_of_a_bar_with_the_latest_loss(capsys):
+    from examples.demo import ProgressPrinter
+
+    printer = ProgressPrinter()
+    printer("dp_dit", "INFO step:100 smpl:3K ep:54 epch:2.17 loss:0.251 grdn:2.7")
+    for done in range(0, 501, 25):
+        printer("dp_dit", f"Training:  {done // 5}%|##| {done}/500 [01:{done % 60:02d}<02:00,  1.2s/step]")
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 6 and out[0].strip().startswith("dp_dit: 0/500 steps, loss 0.251")
+    assert out[-1].strip().startswith("dp_dit: 500/500 steps")
+
+
+def test_rows_published_before_placement_existed_count_as_the_default_placement():
+    old = dict(task="push-v3", demos=10, seed=0, method="dp_dit", priority="", shift="none")
+    assert evidence.row_key(old) == evidence.row_key({**old, "placement": "default"})
+    assert evidence.row_key(old) != evidence.row_key({**old, "placement": "narrow"})

@@ -12,13 +12,20 @@ threshold ("0.2 instead of 0.1"; gymnasium-robotics uses 0.01 m, so we use 0.02 
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
 from lerobot_fdp.envs.base import FDPSimEnv
 from lerobot_fdp.envs.rendering import CameraSpec, FreeCamera
-from lerobot_fdp.envs.specs import ADROIT_CAMERAS, ADROIT_DIMS, ADROIT_FPS, ADROIT_MAX_EPISODE_STEPS
+from lerobot_fdp.envs.specs import (
+    ADROIT_CAMERAS,
+    ADROIT_DIMS,
+    ADROIT_FPS,
+    ADROIT_MAX_EPISODE_STEPS,
+    ADROIT_PLACEMENT_TASKS,
+)
 
 HAMMER_SUCCESS_DISTANCE = 0.02
 
@@ -29,12 +36,21 @@ class AdroitTask:
 
     env_class: str  # "module:Class"
     description: str
+    # What the inner env's reset draws uniformly, as gymnasium-robotics' ``reset_model`` states it:
+    # (model array, id attribute of the inner env, coordinate, low, high). ``placement`` scales each
+    # range about its centre.
+    placement: tuple[tuple[str, str, int, float, float], ...] = field(default=())
 
 
 ADROIT_TASKS: dict[str, AdroitTask] = {
     "door": AdroitTask(
         "gymnasium_robotics.envs.adroit_hand.adroit_door:AdroitHandDoorEnv",
         "Undo the latch and swing the door open.",
+        placement=(
+            ("body_pos", "door_body_id", 0, -0.3, -0.2),
+            ("body_pos", "door_body_id", 1, 0.25, 0.35),
+            ("body_pos", "door_body_id", 2, 0.252, 0.35),
+        ),
     ),
     "hammer": AdroitTask(
         "gymnasium_robotics.envs.adroit_hand.adroit_hammer:AdroitHandHammerEnv",
@@ -47,6 +63,13 @@ ADROIT_TASKS: dict[str, AdroitTask] = {
     "relocate": AdroitTask(
         "gymnasium_robotics.envs.adroit_hand.adroit_relocate:AdroitHandRelocateEnv",
         "Pick up the ball and move it to the target position.",
+        placement=(
+            ("body_pos", "obj_body_id", 0, -0.15, 0.15),
+            ("body_pos", "obj_body_id", 1, -0.15, 0.3),
+            ("site_pos", "target_obj_site_id", 0, -0.2, 0.2),
+            ("site_pos", "target_obj_site_id", 1, -0.2, 0.2),
+            ("site_pos", "target_obj_site_id", 2, 0.15, 0.35),
+        ),
     ),
 }
 
@@ -72,6 +95,7 @@ class AdroitFDPEnv(FDPSimEnv):
     camera_specs = {name: _camera_spec(view) for name, view in ADROIT_CAMERAS.items()}
     render_camera = "corner"
     table_region = ((-0.3, -0.25, 0.0), (0.3, 0.25, 0.0))
+    placement_tasks = ADROIT_PLACEMENT_TASKS
 
     @property
     def dims(self) -> tuple[int, int, int]:
@@ -89,7 +113,15 @@ class AdroitFDPEnv(FDPSimEnv):
         return _load_class(self.spec_task.env_class)()
 
     def _reset_inner(self, seed: int | None) -> np.ndarray:
-        return self.inner.reset(seed=seed)[0]
+        flat = self.inner.reset(seed=seed)[0]
+        if self.placement_scale == 1.0:
+            return flat
+        for array, id_attr, axis, low, high in self.spec_task.placement:
+            values = getattr(self.model, array)[getattr(self.inner, id_attr)]
+            centre = (low + high) / 2
+            values[axis] = centre + self.placement_scale * (values[axis] - centre)
+        mujoco.mj_forward(self.model, self.data)
+        return self.inner._get_obs()
 
     def _step_inner(self, action) -> tuple[np.ndarray, float, bool]:
         flat, reward, *_ = self.inner.step(np.asarray(action, dtype=np.float64).reshape(-1))

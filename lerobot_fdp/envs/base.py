@@ -27,7 +27,7 @@ from gymnasium import spaces
 
 from lerobot_fdp.envs.rendering import CameraSpec, FastCameraRenderer
 from lerobot_fdp.envs.shifts import SceneInfo, make_shift, non_robot_geoms
-from lerobot_fdp.envs.specs import check_choice
+from lerobot_fdp.envs.specs import check_choice, placement_scale
 
 Region = tuple[tuple[float, float, float], tuple[float, float, float]]
 
@@ -49,6 +49,7 @@ class FDPSimEnv(gym.Env):
     render_camera: str  # the camera ``render()`` shows
     table_region: Region  # where distractor shifts may put objects
     dims: tuple[int, int, int]  # (n_robot, n_env, action_dim); may depend on the task
+    placement_tasks: Iterable[str] | None = None  # tasks whose placement range can be scaled (None: all)
 
     def __init__(
         self,
@@ -61,9 +62,16 @@ class FDPSimEnv(gym.Env):
         shift: str = "none",
         shift_severity: float = 1.0,
         render_size: int = 128,
+        placement: str | float = "default",
     ):
         super().__init__()
         self.task = check_choice(self.task_label, self.default_task if task is None else task, self.tasks)
+        self.placement_scale = placement_scale(placement)
+        if self.placement_scale != 1.0 and self.placement_tasks is not None and self.task not in self.placement_tasks:
+            raise ValueError(
+                f"placement {placement!r} is not available for {self.task_label} {self.task!r} (it draws no "
+                f"object placement); tasks with a placement range: {', '.join(self.placement_tasks)}"
+            )
         self.cameras = tuple(check_choice("camera", c, self.camera_specs) for c in cameras)
         self._max_episode_steps = self._check_episode_steps(
             self.default_max_episode_steps if max_episode_steps is None else max_episode_steps
@@ -111,7 +119,8 @@ class FDPSimEnv(gym.Env):
         raise NotImplementedError
 
     def _reset_inner(self, seed: int | None) -> np.ndarray:
-        """Reset the inner env with ``seed``; its flat observation."""
+        """Reset the inner env with ``seed`` (placement range scaled by ``self.placement_scale``);
+        its flat observation."""
         raise NotImplementedError
 
     def _step_inner(self, action) -> tuple[np.ndarray, float, bool]:

@@ -19,6 +19,7 @@ from lerobot_fdp.envs.specs import (
     ADROIT_DIMS,
     ADROIT_FPS,
     ADROIT_MAX_EPISODE_STEPS,
+    ADROIT_PLACEMENT_TASKS,
     SHIFTS,
     METAWORLD_CAMERA_NAMES,
     METAWORLD_DIMS,
@@ -26,6 +27,7 @@ from lerobot_fdp.envs.specs import (
     METAWORLD_MAX_EPISODE_STEPS,
     check_choice,
     metaworld_task_names,
+    placement_scale,
 )
 
 
@@ -37,7 +39,8 @@ def _parse_cameras(cameras: str | list[str] | tuple[str, ...]) -> list[str]:
 
 @dataclass
 class _FDPSimEnvConfig(EnvConfig):
-    """Shared fields: cameras (comma-separated), image size, episode length, visual shift."""
+    """Shared fields: cameras (comma-separated), image size, episode length, visual shift, placement
+    range (``narrow`` / ``default`` / ``wide`` or a factor of the suite's range, see ``specs.PLACEMENTS``)."""
 
     cameras: str = ""
     image_size: int = 96
@@ -46,9 +49,11 @@ class _FDPSimEnvConfig(EnvConfig):
     shift: str = "none"
     shift_severity: float = 1.0
     render_size: int = 128
+    placement: str = "default"
 
     def _finish(self, n_robot: int, n_env: int, action_dim: int, valid_cameras) -> None:
         check_choice("shift", self.shift, SHIFTS)
+        placement_scale(self.placement)
         if self.shift_severity < 0:
             raise ValueError(f"shift_severity must be >= 0, got {self.shift_severity}")
         if self.image_size <= 0:
@@ -79,6 +84,7 @@ class _FDPSimEnvConfig(EnvConfig):
             "shift": self.shift,
             "shift_severity": self.shift_severity,
             "render_size": self.render_size,
+            "placement": self.placement,
         }
 
 
@@ -89,7 +95,8 @@ class AdroitEnvConfig(_FDPSimEnvConfig):
 
     ``--env.cameras=top,front`` (valid: top, front, wide, corner; default none: state-only),
     ``--env.image_size=96``, ``--env.episode_length=475`` (the paper's max length; 0 means 475),
-    ``--env.shift=none|color|distractor|occlusion``, ``--env.shift_severity=1.0``.
+    ``--env.shift=none|color|distractor|occlusion``, ``--env.shift_severity=1.0``,
+    ``--env.placement=narrow|default|wide`` (door and relocate: the door's / ball's and target's range).
     """
 
     task: str = "door"
@@ -99,6 +106,11 @@ class AdroitEnvConfig(_FDPSimEnvConfig):
 
     def __post_init__(self):
         check_choice("adroit task", self.task, list(ADROIT_DIMS))
+        if placement_scale(self.placement) != 1.0 and self.task not in ADROIT_PLACEMENT_TASKS:
+            raise ValueError(
+                f"--env.placement={self.placement} is not available for adroit task {self.task!r}; "
+                f"tasks with a placement range: {', '.join(ADROIT_PLACEMENT_TASKS)}"
+            )
         n_robot, n_env, action_dim = ADROIT_DIMS[self.task]
         self._finish(n_robot, n_env, action_dim, ADROIT_CAMERA_NAMES)
 
@@ -124,7 +136,8 @@ class FDPMetaworldEnvConfig(_FDPSimEnvConfig):
 
     ``--env.cameras=corner2`` (valid: corner, corner2, corner3, topview, behindGripper, gripperPOV),
     ``--env.image_size=96``, ``--env.episode_length=500`` (0 means 500, Metaworld's max path length),
-    ``--env.shift=...``, ``--env.shift_severity=...``.
+    ``--env.shift=...``, ``--env.shift_severity=...``, ``--env.placement=narrow|default|wide`` (the
+    task's object and goal range scaled about its centre).
     """
 
     task: str = "push-v3"

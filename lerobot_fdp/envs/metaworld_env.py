@@ -11,7 +11,8 @@ two object poses (xyz + quaternion, 14) + goal xyz (3) (the 39-dim observation w
 previous frame); ``pixels`` ``{camera: (H, W, 3) uint8}`` from the model's cameras. ``raw_obs`` keeps the
 full 39-dim observation for the experts. Episodes last ``specs.METAWORLD_MAX_EPISODE_STEPS``
 (Metaworld's ``max_path_length``) and end on success; ``info["is_success"]`` is Metaworld's ``success``.
-Seeds randomise object and goal positions (``reset(seed=...)``). The rest is ``FDPSimEnv``'s
+Seeds randomise object and goal positions (``reset(seed=...)``) within the task's
+``_random_reset_space``, which ``placement`` scales about its centre. The rest is ``FDPSimEnv``'s
 (``envs.base``).
 """
 
@@ -34,6 +35,14 @@ _UPSIDE_DOWN = {"corner", "corner2", "corner3"}  # these model cameras render ro
 def state_split(raw_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """39-dim Metaworld observation -> (agent_pos (4,), environment_state (17,))."""
     return raw_obs[:4].copy(), np.concatenate([raw_obs[4:18], raw_obs[36:39]])
+
+
+def scaled_box(box, scale: float):
+    """``box`` scaled by ``scale`` about its centre (a gymnasium ``Box`` of the same dtype)."""
+    from gymnasium.spaces import Box
+
+    centre, half = (box.high + box.low) / 2, (box.high - box.low) / 2
+    return Box(centre - scale * half, centre + scale * half, dtype=box.dtype)
 
 
 class MetaworldFDPEnv(FDPSimEnv):
@@ -64,6 +73,7 @@ class MetaworldFDPEnv(FDPSimEnv):
         inner.set_task(mt1.train_tasks[0])
         inner._freeze_rand_vec = False  # new object/goal positions every reset ...
         inner.seeded_rand_vec = True  # ... drawn from the seeded RNG
+        inner._random_reset_space = scaled_box(inner._random_reset_space, self.placement_scale)
         self.raw_obs = np.zeros(inner.observation_space.shape)
         return inner
 

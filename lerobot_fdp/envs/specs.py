@@ -10,6 +10,11 @@ from collections.abc import Iterable
 
 SHIFTS = ("none", "color", "distractor", "occlusion")
 
+# Placement range: how far the task's objects and goals may lie from the centre of the suite's own
+# randomisation range, as a factor of its half-width (``default`` is the suite's range unchanged).
+# The paper's block-pick S/M/L study: a small range favours ``prop>vision``, a large one ``vision>prop``.
+PLACEMENTS = {"narrow": 0.25, "default": 1.0, "wide": 1.5}
+
 # Paper, appendix table "Environment specifications": Env. Obs. Dim. / Rob. Obs. Dim. / Action Dim.
 ADROIT_DIMS = {"door": (27, 12, 28), "hammer": (33, 13, 26), "pen": (24, 21, 24), "relocate": (30, 9, 30)}
 # Adroit cameras: a camera of the MJCF model (its name) or a free viewpoint (``rendering.FreeCamera``'s
@@ -21,6 +26,7 @@ ADROIT_CAMERAS = {
     "corner": {"lookat": (0.0, 0.0, 0.2), "distance": 1.2, "azimuth": 45.0, "elevation": -30.0},
 }
 ADROIT_CAMERA_NAMES = tuple(ADROIT_CAMERAS)
+ADROIT_PLACEMENT_TASKS = ("door", "relocate")  # the tasks whose reset draws object positions
 ADROIT_MAX_EPISODE_STEPS = 475  # the paper's "Max. Len." (gymnasium-robotics registers 200)
 ADROIT_FPS = 100  # 5 physics steps of 2 ms
 
@@ -47,6 +53,21 @@ METAWORLD_TASKS = (
 
 def metaworld_task_names() -> tuple[str, ...]:
     return METAWORLD_TASKS
+
+
+def placement_scale(placement: str | float) -> float:
+    """``--env.placement``: a name of ``PLACEMENTS`` or a positive factor (``"0.5"``) -> the factor."""
+    if isinstance(placement, str) and placement in PLACEMENTS:
+        return PLACEMENTS[placement]
+    try:
+        scale = float(placement)
+    except (TypeError, ValueError):
+        scale = float("nan")
+    if not scale > 0 or scale == float("inf"):
+        raise ValueError(
+            f"Unknown placement {placement!r}; valid: {', '.join(PLACEMENTS)} or a positive factor such as 0.5"
+        )
+    return scale
 
 
 def check_choice(what: str, value: str, valid: Iterable[str]) -> str:

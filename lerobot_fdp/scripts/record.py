@@ -4,18 +4,22 @@ Example::
 
     lerobot-fdp-record --env metaworld --task push-v3 --episodes 50 --cameras corner2 \\
         --image-size 96 --output data/push [--repo-id local/push] [--seed 0] \\
-        [--shift none --shift-severity 1.0]
+        [--shift none --shift-severity 1.0] [--placement default]
 
 Episodes use seeds ``seed, seed+1, ...`` (default 0; ``lerobot-eval`` starts at 1000, so the default
 demos never share an initial state with evaluation). Only successful episodes are written; the
 expert's success rate is printed. Features: ``observation.state``, ``observation.environment_state``,
 ``observation.images.<cam>`` (dtype ``image``, stored in parquet), ``action``; plus the task string.
+How it was recorded (env, task, seeds, placement, shift, cameras, expert noise) is written to
+``meta/recording.json`` beside LeRobot's own metadata; ``lerobot-eval --env.placement=...`` applies the
+same placement range.
 Bad input (unknown env/task/camera/shift, an existing output folder) fails before anything is written.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -30,12 +34,15 @@ from lerobot_fdp.envs.specs import (  # noqa: E402
     ADROIT_DIMS,
     ADROIT_FPS,
     ADROIT_MAX_EPISODE_STEPS,
+    ADROIT_PLACEMENT_TASKS,
     METAWORLD_CAMERA_NAMES,
     METAWORLD_FPS,
     METAWORLD_MAX_EPISODE_STEPS,
     METAWORLD_TASKS,
+    PLACEMENTS,
     SHIFTS,
     check_choice,
+    placement_scale,
 )
 
 SUITES = {
@@ -61,6 +68,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--shift", default="none", help="none|color|distractor|occlusion")
     p.add_argument("--shift-severity", type=float, default=1.0)
+    p.add_argument(
+        "--placement", default="default",
+        help=f"object/goal placement range: {'|'.join(PLACEMENTS)} or a factor of the suite's range",
+    )
     p.add_argument("--noise", type=float, default=None, help="expert action-noise std (default: the expert's)")
     p.add_argument("--max-steps", type=int, default=0, help="episode length (0: the suite's default)")
     return p.parse_args(argv)
@@ -77,6 +88,15 @@ def validate(args: argparse.Namespace) -> list[str]:
     check_choice("shift", args.shift, SHIFTS)
     if args.shift_severity < 0:
         raise ValueError(f"--shift-severity must be >= 0, got {args.shift_severity}")
+    try:
+        scale = placement_scale(args.placement)
+    except ValueError as err:
+        raise ValueError(f"--placement: {err}") from None
+    if scale != 1.0 and args.env == "adroit" and args.task not in ADROIT_PLACEMENT_TASKS:
+        raise ValueError(
+            f"--placement={args.placement} is not available for adroit task {args.task!r}; "
+            f"tasks with a placement range: {', '.join(ADROIT_PLACEMENT_TASKS)}"
+        )
     if args.successes < 0:
         raise ValueError(f"--successes must be >= 0, got {args.successes}")
     if args.episodes < 1:
@@ -92,6 +112,7 @@ def build_env(args: argparse.Namespace, cams: list[str]):
     kwargs = dict(
         task=args.task, cameras=tuple(cams), image_height=args.image_size, image_width=args.image_size,
         terminate_on_success=True, shift=args.shift, shift_severity=args.shift_severity,
+        placement=args.placement,
     )
     max_steps = args.max_steps or SUITES[args.env][3]
     if args.env == "adroit":
@@ -176,10 +197,32 @@ def record(args: argparse.Namespace) -> dict:
     if n_success == 0:
         shutil.rmtree(args.output, ignore_errors=True)
         raise ValueError(f"the {args.env}/{args.task} expert succeeded in none of {n_rollouts} episodes; wrote nothing")
+    write_recording_info(args, cams, n_success, n_rollouts)
     rate = n_success / n_rollouts
     print(f"Expert success rate: {rate:.1%} ({n_success}/{n_rollouts}); "
           f"wrote {n_success} episodes to {args.output}")
     return {"success_rate": rate, "episodes_written": n_success, "output": args.output}
+
+
+def write_recording_info(args: argparse.Namespace, cams: list[str], n_success: int, n_rollouts: int) -> None:
+    """``meta/recording.json``: what the demonstrations were recorded under, so that evaluation can
+    match it (``--env.placement``, ``--env.image_size``, ``--env.cameras``)."""
+    info = {
+        "env": args.env,
+        "task": args.task,
+        "first_seed": args.seed,
+        "rollouts": n_rollouts,
+        "episodes_written": n_success,
+        "placement": args.placement,
+        "placement_scale": placement_scale(args.placement),
+        "shift": args.shift,
+        "shift_severity": args.shift_severity,
+        "cameras": cams,
+        "image_size": args.image_size,
+        "expert_noise": args.noise,
+        "max_steps": args.max_steps or SUITES[args.env][3],
+    }
+    (Path(args.output) / "meta" / "recording.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:

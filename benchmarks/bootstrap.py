@@ -1,0 +1,70 @@
+"""Paired differences against a baseline with a hierarchical bootstrap 95% interval.
+
+A cell of the evidence tables is one method on one setting over several training seeds, each seed
+evaluated on the same episodes (env seeds) as the baseline's run of that seed. The difference of a
+method against the baseline is taken per seed (success points), and its uncertainty has two sources:
+which training seeds were drawn, and which episodes each seed was evaluated on. The bootstrap
+resamples both: seeds with replacement, then, for every drawn seed, each policy's episodes with
+replacement (a binomial draw at that seed's success rate, which is what resampling its Bernoulli
+episode outcomes gives). The interval is the 2.5 and 97.5 percentiles of the resampled mean
+difference.
+
+    >>> result = paired_difference({0: (30, 50), 1: (40, 50)}, {0: (20, 50), 1: (10, 50)})
+    >>> result["per_seed"], result["mean"]
+    ([10.0, 30.0], 20.0)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+RESAMPLES = 10_000
+
+
+def paired_difference(
+    method: dict[int, tuple[float, int]],
+    baseline: dict[int, tuple[float, int]],
+    resamples: int = RESAMPLES,
+    rng_seed: int = 0,
+) -> dict:
+    """``method`` and ``baseline`` map a training seed to (success %, episodes). Seeds that only one of
+    them has are left out. Returns the seeds used, the per-seed differences (points), their mean and
+    the bootstrap 95% interval ``ci`` (points)."""
+    seeds = sorted(set(method) & set(baseline))
+    if not seeds:
+        raise ValueError("no training seed is shared by the method and the baseline")
+    rates_m = np.array([method[s][0] / 100 for s in seeds])
+    rates_b = np.array([baseline[s][0] / 100 for s in seeds])
+    n_m = np.array([method[s][1] for s in seeds])
+    n_b = np.array([baseline[s][1] for s in seeds])
+    per_seed = 100 * (rates_m - rates_b)
+
+    rng = np.random.default_rng(rng_seed)
+    drawn = rng.integers(len(seeds), size=(resamples, len(seeds)))  # seeds with replacement
+    episodes_m = rng.binomial(n_m[drawn], rates_m[drawn]) / n_m[drawn]  # each drawn seed's episodes again
+    episodes_b = rng.binomial(n_b[drawn], rates_b[drawn]) / n_b[drawn]
+    boot = 100 * (episodes_m - episodes_b).mean(axis=1)
+    low, high = np.percentile(boot, [2.5, 97.5])
+    return {
+        "seeds": seeds,
+        "per_seed": [round(float(d), 6) for d in per_seed],
+        "mean": float(per_seed.mean()),
+        "ci": (float(low), float(high)),
+    }
+
+
+def verdict(result: dict, claimed: float | None = None) -> str:
+    """One plain sentence: is the difference told apart from zero, and is a claimed gain inside the interval."""
+    low, high = result["ci"]
+    if low > 0:
+        sign = "ahead of the baseline (the interval excludes 0)"
+    elif high < 0:
+        sign = "behind the baseline (the interval excludes 0)"
+    else:
+        sign = "not told apart from the baseline at this scale (the interval contains 0)"
+    text = (f"{result['mean']:+.1f} points (95% CI {low:+.1f} to {high:+.1f}, {len(result["seeds"])} seed{"s" * (len(result["seeds"]) > 1)}): "
+            f"{sign}")
+    if claimed is not None:
+        where = "inside" if low <= claimed <= high else ("above" if claimed > high else "below")
+        text += f"; the paper's {claimed:+.0f} is {where} the interval"
+    return text + "."

@@ -1,0 +1,59 @@
+"""Paired differences against DP-DiT with the hierarchical bootstrap interval, and the report's table of them."""
+
+import pytest
+
+from benchmarks.bootstrap import paired_difference, verdict
+from benchmarks.report import paired, paired_table
+
+
+def test_per_seed_differences_and_their_mean():
+    result = paired_difference({0: (40.0, 50), 1: (48.0, 50), 2: (26.0, 50)}, {0: (38.0, 50), 1: (38.0, 50), 2: (40.0, 50)})
+    assert result["seeds"] == [0, 1, 2] and result["per_seed"] == [2.0, 10.0, -14.0]
+    assert result["mean"] == pytest.approx(-2 / 3)
+    low, high = result["ci"]
+    assert low < result["mean"] < high and low < 0 < high
+
+
+def test_a_consistent_large_gap_excludes_zero_and_equal_policies_do_not():
+    gap = paired_difference({s: (70.0, 50) for s in range(5)}, {s: (20.0, 50) for s in range(5)})
+    assert gap["ci"][0] > 35 and gap["ci"][1] < 65
+    same = paired_difference({s: (30.0, 50) for s in range(5)}, {s: (30.0, 50) for s in range(5)})
+    assert same["ci"][0] < 0 < same["ci"][1]
+    assert "ahead" in verdict(gap, 50) and "inside" in verdict(gap, 50) and "above" in verdict(gap, 70)
+    assert "below" in verdict(gap, 30)
+    assert "not told apart" in verdict(same)
+
+
+def test_more_episodes_and_more_seeds_narrow_the_interval():
+    width = lambda r: r["ci"][1] - r["ci"][0]  # noqa: E731
+    few = paired_difference({0: (40.0, 20)}, {0: (30.0, 20)})
+    many = paired_difference({0: (40.0, 200)}, {0: (30.0, 200)})
+    assert width(many) < width(few) / 2
+    spread = {0: (10.0, 50), 1: (50.0, 50), 2: (30.0, 50)}
+    assert width(paired_difference(spread, {s: (20.0, 50) for s in range(3)})) > width(
+        paired_difference({s: (30.0, 50) for s in range(3)}, {s: (20.0, 50) for s in range(3)}))
+
+
+def test_the_interval_is_reproducible_and_unshared_seeds_are_refused():
+    a, b = {0: (40.0, 50), 1: (20.0, 50)}, {0: (30.0, 50), 1: (30.0, 50)}
+    assert paired_difference(a, b) == paired_difference(a, b)
+    assert paired_difference({**a, 7: (100.0, 50)}, b)["seeds"] == [0, 1]  # only seeds both have
+    with pytest.raises(ValueError, match="no training seed"):
+        paired_difference({3: (10.0, 50)}, b)
+
+
+def test_report_pairs_each_method_with_dp_dit_and_adapted_ones_with_adapted_dp_dit():
+    def row(method, priority, seed, success, shift="none"):
+        return dict(task="push-v3", placement="narrow", demos=25, seed=seed, method=method, priority=priority,
+                    shift=shift, success=success, episodes=50)
+
+    results = [row("dp_dit", "", 0, 20.0), row("dp_dit", "", 1, 30.0), row("fdp_blockwise", "prop>vision", 0, 50.0),
+               row("fdp_blockwise", "prop>vision", 1, 40.0), row("dp_dit_adapted", "", 0, 10.0, "color"),
+               row("fdp_blockwise_adapted", "prop>vision", 0, 30.0, "color")]
+    comparisons = paired(results)
+    assert set(comparisons) == {("push-v3 (narrow)", 25, "fdp_blockwise", "prop>vision", "none"),
+                                ("push-v3 (narrow)", 25, "fdp_blockwise_adapted", "prop>vision", "color")}
+    assert comparisons[("push-v3 (narrow)", 25, "fdp_blockwise", "prop>vision", "none")]["per_seed"] == [30.0, 10.0]
+    table = paired_table(comparisons)
+    assert "| push-v3 (narrow) | 25 | FDP blockwise | prop>vision | none | DP-DiT | +30 / +10 | +20.0 |" in table
+    assert "DP-DiT, fine-tuned to the shift | +20 | +20.0 |" in table
