@@ -1,14 +1,18 @@
 """Checkpoints: exact round trips, self-contained residual checkpoints, pinned base statistics."""
 
-from __future__ import annotations
-
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
 import torch
 from conftest import ACTION_DIM, random_batch, tiny_config
-from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.configs import parser
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.datasets.factory import make_dataset
+from lerobot.policies.factory import make_policy
+from lerobot.processor import NormalizerProcessorStep
 from safetensors.torch import load_file
 
 from lerobot_fdp.policy import FDPConfig
@@ -114,6 +118,29 @@ def test_residual_takes_unset_architecture_fields_from_the_base_and_rejects_expl
             FDPPolicy(explicit)  # 12 and 16 are the paper's defaults: still an explicit flag
 
 
+def test_residual_takes_the_normalisation_mapping_from_the_base_and_rejects_another(tmp_path):
+    """normalization_mapping is base-defined: unset, a residual normalises as its base did (here
+    STATE by mean and std, not the default min-max); set to anything else, it is refused."""
+    base_mapping = {**FDPConfig(device="cpu").normalization_mapping, "STATE": NormalizationMode.MEAN_STD}
+    assert FDPConfig(device="cpu").normalization_mapping["STATE"] is NormalizationMode.MIN_MAX
+    base_config = tiny_config(normalization_mapping=base_mapping)
+    FDPPolicy(base_config).save_pretrained(tmp_path / "base")
+    make_fdp_pre_post_processors(base_config, _stats(0.0))[0].save_pretrained(tmp_path / "base")
+    config = tiny_config(phase="residual", base_path=str(tmp_path / "base"))
+    assert config.normalization_mapping is None  # parsing reads no file
+    preprocessor, postprocessor = make_fdp_pre_post_processors(config, _stats(3.0))  # before the policy
+    assert config.normalization_mapping == base_mapping
+    normalizer = next(step for step in preprocessor.steps if isinstance(step, NormalizerProcessorStep))
+    assert normalizer.norm_map[FeatureType.STATE] is NormalizationMode.MEAN_STD
+    assert postprocessor.steps[0].norm_map[FeatureType.ACTION] is NormalizationMode.MIN_MAX
+    FDPPolicy(tiny_config(phase="residual", base_path=str(tmp_path / "base"), normalization_mapping=base_mapping))
+    explicit = tiny_config(phase="residual", base_path=str(tmp_path / "base"),
+                           normalization_mapping={**base_mapping, "STATE": NormalizationMode.MIN_MAX})
+    with pytest.raises(ValueError, match=r"--policy\.normalization_mapping=.*'STATE': 'MIN_MAX'.*conflicts with the "
+                                         r"base checkpoint.*'STATE': 'MEAN_STD'"):
+        FDPPolicy(explicit)
+
+
 def test_parsing_a_residual_config_does_no_io(tmp_path):
     config = tiny_config(phase="residual", base_path=str(tmp_path / "missing"))
     assert config.base_path == str(tmp_path / "missing")
@@ -197,3 +224,43 @@ def test_adapting_an_fdp_checkpoint_starts_from_its_base_and_residual(tmp_path):
                 priority="prop>vision,env-state", phase="residual", composition="output", base_path=str(tmp_path / "fdp")
             )
         )
+
+
+@parser.wrap()
+def parse_lerobot_train_flags(cfg: TrainPipelineConfig) -> TrainPipelineConfig:
+    """lerobot-train's ``main`` up to its config: parse ``sys.argv`` (``--policy.path`` included), validate."""
+    cfg.validate()
+    return cfg
+
+
+def test_fine_tuning_a_residual_checkpoint_through_policy_path_fails_before_training(tmp_path, tiny_dataset, monkeypatch):
+    """lerobot-train --policy.path=<residual checkpoint> would load the checkpoint's processors with the
+    new dataset's statistics for the frozen base: it fails building the policy (before the processors,
+    the optimizer or any step), naming the route that keeps the base's statistics. The same checkpoint
+    resumed (--config_path, no --policy.path: its saved statistics stay) builds."""
+    torch.manual_seed(0)
+    base_config = tiny_config(priority="prop>vision,env-state")
+    FDPPolicy(base_config).save_pretrained(tmp_path / "base")
+    make_fdp_pre_post_processors(base_config, _stats(0.0))[0].save_pretrained(tmp_path / "base")
+    config = tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(tmp_path / "base"))
+    FDPPolicy(config).save_pretrained(tmp_path / "fdp")
+    make_fdp_pre_post_processors(config, _stats(3.0))[0].save_pretrained(tmp_path / "fdp")
+    out = tmp_path / "out"
+    monkeypatch.setattr(sys, "argv", [
+        "lerobot-train", f"--policy.path={tmp_path / 'fdp'}", "--policy.push_to_hub=false", "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}", f"--output_dir={out}", "--steps=1", "--batch_size=2", "--num_workers=0",
+    ])
+    cfg = parse_lerobot_train_flags()
+    dataset = make_dataset(cfg)
+    assert not torch.equal(torch.as_tensor(dataset.meta.stats["action"]["min"]), torch.full((3,), -1.0))  # other stats
+    with pytest.raises(ValueError) as error:
+        make_policy(cfg.policy, ds_meta=dataset.meta, rename_map=cfg.rename_map)
+    message = str(error.value)
+    assert f"--policy.path={tmp_path / 'fdp'} is an FDP residual checkpoint" in message
+    assert (f"--policy.type=fdp --policy.phase=residual --policy.base_path={tmp_path / 'fdp'} "
+            "'--policy.priority=prop>vision,env-state' --policy.composition=blockwise") in message
+    assert not out.exists()
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--config_path={tmp_path / 'fdp'}", "--resume=true"])
+    resumed = make_policy(cfg.policy, ds_meta=dataset.meta)  # a resume keeps the saved statistics: allowed
+    assert resumed.config.phase == "residual"

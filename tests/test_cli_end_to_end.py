@@ -130,7 +130,7 @@ def test_bad_priority_fails_before_training_and_writes_nothing(tiny_dataset, tmp
     result = train(tiny_dataset, out, "--policy.priority=prop>sound")
     assert result.returncode != 0
     assert "unknown modality 'sound'" in result.stderr
-    assert "observation.images.top" in result.stderr  # names what the dataset has
+    assert "--policy.priority='prop>sound'" in result.stderr  # names the flag; fails before the dataset opens
     assert "Start offline training" not in result.stderr
     assert not out.exists()
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import ACTION_DIM, random_batch, tiny_config
+from conftest import ACTION_DIM, IMAGE_SHAPE, random_batch, tiny_config
+from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.validation import validation_draws
@@ -235,6 +236,36 @@ def test_cfg_drops_the_weaker_modality_at_the_configured_rate():
     for _ in range(50):
         policy.forward(random_batch(batch_size=64))
     assert abs(sum(dropped) / len(dropped) - 0.2) < 0.03
+
+
+def test_cfg_drops_the_whole_deprioritised_group_at_once():
+    """`prop>vision` with two cameras: in training, a sample keeps both cameras or drops both (never
+    one of them), and the prioritised-only condition comes at cfg_drop_prob: over 10,240 samples
+    (standard error 0.004) within 0.02. Only the drop mask matters, so a spy stands in for the
+    encoder and no ResNet runs."""
+    torch.manual_seed(0)
+    wrist = "observation.images.wrist"
+    config = tiny_config(priority="prop>vision", phase="cfg", cfg_drop_prob=0.2)
+    config.input_features[wrist] = PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE)
+    policy = FDPPolicy(config)
+    cameras = ("observation.images.top", wrist)
+    assert policy.deprioritized_keys == cameras
+    masks = []
+
+    def encode(observations, drop=None):
+        masks.append(drop)
+        batch = observations["observation.state"].shape[0]
+        return policy.base.dit.embed_condition(torch.zeros(batch, policy.base.encoder.out_dim))  # (B, D)
+
+    policy.base.encode = encode
+    batch = random_batch(batch_size=512)
+    batch[wrist] = torch.rand(512, 2, *IMAGE_SHAPE, generator=torch.Generator().manual_seed(1))
+    for _ in range(20):
+        policy.forward(batch)
+    assert len(masks) == 20 and all(set(drop) == set(cameras) for drop in masks)
+    top, wrist_dropped = (torch.cat([drop[key] for drop in masks]) for key in cameras)
+    assert torch.equal(top, wrist_dropped)  # no partial drop: one draw for the whole group
+    assert top.numel() == 10240 and abs(top.float().mean().item() - 0.2) < 0.02
 
 
 def test_cfg_with_zero_weight_equals_the_conditional_model():

@@ -1,7 +1,11 @@
 """Priority strings resolve to feature keys; bad ones fail naming the key and the available keys."""
 
+import draccus
 import pytest
+from conftest import tiny_config
+from lerobot.configs.train import TrainPipelineConfig
 
+from lerobot_fdp.policy import FDPConfig
 from lerobot_fdp.policy.priority import parse_priority
 
 KEYS = [
@@ -49,3 +53,57 @@ def test_bad_priority_names_the_problem(spec, fragment):
     assert fragment in str(error.value)
     if "groups" not in fragment:
         assert "observation.images.wrist" in str(error.value)  # lists the available keys
+
+
+SYNTAX_ERRORS = [
+    ("prop>", "group 2 is empty"),
+    (">vision", "group 1 is empty"),
+    ("", "group 1 is empty"),
+    ("prop,,vision", "group 1 is empty"),
+    (">>", "3 groups"),
+    ("prop>vision>tactile", "3 groups"),
+    ("prop>lidar", "unknown modality 'lidar'"),
+]
+
+
+@pytest.mark.parametrize(("spec", "fragment"), SYNTAX_ERRORS)
+def test_priority_syntax_errors_fail_when_the_config_is_built(spec, fragment):
+    """No features are known yet (as while lerobot-train parses its flags): the syntax alone fails,
+    naming the flag and the expected form."""
+    with pytest.raises(ValueError) as error:
+        FDPConfig(priority=spec, device="cpu")
+    message = str(error.value)
+    assert message.startswith(f"--policy.priority='{spec}'") and fragment in message
+    assert "expected 'prioritised>rest'" in message and "prop, env-state, vision" in message
+
+
+# On the command line, a value starting with '>' ('>>', '>vision') is read as YAML first and fails
+# there (a YAML block scalar), also before any dataset is opened; these reach FDPConfig.
+CLI_SYNTAX_ERRORS = [error for error in SYNTAX_ERRORS if error[0] and not error[0].startswith(">")]
+
+
+@pytest.mark.parametrize(("spec", "fragment"), CLI_SYNTAX_ERRORS)
+def test_priority_syntax_errors_fail_while_lerobot_train_parses_its_flags(spec, fragment):
+    """draccus decodes --policy.* into FDPConfig before any dataset is opened (this repo id does not
+    exist); the ValueError is the cause of its DecodingError, so the traceback shows it."""
+    args = ["--policy.type=fdp", f"--policy.priority={spec}", "--policy.device=cpu", "--dataset.repo_id=local/none"]
+    with pytest.raises(draccus.utils.DecodingError) as error:
+        draccus.parse(TrainPipelineConfig, args=args)
+    cause = error.value
+    while cause is not None and not isinstance(cause, ValueError):
+        cause = cause.__cause__ or cause.__context__
+    assert cause is not None and str(cause).startswith(f"--policy.priority='{spec}'") and fragment in str(cause)
+
+
+@pytest.mark.parametrize(
+    ("spec", "fragment"),
+    [("prop>pcd", "'pcd' matches no input feature"), ("prop>observation.images.side", "is not an input")],
+)
+def test_key_errors_wait_for_the_features(spec, fragment):
+    """A well-formed priority naming a modality the dataset lacks parses, and fails in
+    validate_features, where the features are known, listing them."""
+    config = tiny_config(priority=spec)
+    with pytest.raises(ValueError) as error:
+        config.validate_features()
+    assert str(error.value).startswith(f"--policy.priority='{spec}'") and fragment in str(error.value)
+    assert "observation.images.top" in str(error.value)

@@ -5,13 +5,16 @@ A residual-phase ``FDPConfig`` names its base with ``base_path``. This module
 1. resolves it to a checkpoint folder (``BaseCheckpoint.resolve``): a ``pretrained_model`` folder
    or the folder above it (``out/checkpoints/last``), a ``lerobot-train`` run folder whose
    checkpoint with the lowest held-out loss is taken (``base_selection=validation``), or a hub id;
-2. adopts the base's architecture into the config, refusing explicit values that disagree
-   (``adopt_architecture``, run when the dataset window or the policy is first built);
+2. adopts the base's architecture and normalisation mapping into the config, refusing explicit
+   values that disagree (``adopt_architecture``, run when the dataset window or the policy is first
+   built);
 3. checks the run's features against the base's: the same keys, shapes and order (the encoders
    concatenate features in priority order, so another order would scramble the conditioning);
 4. loads the weights: the base, to freeze it; or base and residual of a residual checkpoint, whose
    residual is then fine-tuned (few-shot adaptation) (``load_base``);
-5. pins the base's normalisation statistics in the processors (``pinned_base_stats``).
+5. pins the base's normalisation statistics in the processors (``pinned_base_stats``), and refuses
+   ``lerobot-train --policy.path=<residual checkpoint>``, which would not
+   (``refuse_generic_fine_tuning``).
 
 It reads the saved config through LeRobot's config registry and never imports the config module,
 which imports it.
@@ -26,7 +29,7 @@ from pathlib import Path
 
 import torch
 from huggingface_hub import snapshot_download
-from lerobot.configs import PreTrainedConfig
+from lerobot.configs import PreTrainedConfig, parser
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, POLICY_PREPROCESSOR_DEFAULT_NAME
 from safetensors.torch import load_file
@@ -56,6 +59,7 @@ BASE_DEFINED_FIELDS = (
     "beta_end",
     "clip_sample",
     "clip_sample_range",
+    "normalization_mapping",
 )
 
 
@@ -110,7 +114,7 @@ class BaseCheckpoint:
         """Set ``config``'s unset base-defined fields to the base's; raise for an explicit value that
         differs (``crop_shape=None`` counts as unset)."""
         for name in BASE_DEFINED_FIELDS:
-            ours, theirs = _as_list(getattr(config, name)), _as_list(getattr(self.config, name))
+            ours, theirs = _comparable(getattr(config, name)), _comparable(getattr(self.config, name))
             if ours is None:
                 if theirs is not None:
                     logging.info("FDP residual phase: %s=%s taken from the base checkpoint.", name, theirs)
@@ -207,5 +211,36 @@ def pinned_base_stats(config, dataset_stats):
     return stats
 
 
-def _as_list(value):
-    return list(value) if isinstance(value, tuple) else value
+def refuse_generic_fine_tuning(config, dataset_stats) -> None:
+    """Raise inside ``lerobot-train --policy.path=<residual checkpoint>``, before any training step.
+
+    On that route LeRobot loads the checkpoint's processors with this dataset's statistics in place
+    of the saved ones (its overrides replace the normaliser's statistics whole and never call this
+    plugin's processor factory), so the frozen base would see inputs and actions normalised unlike
+    in its training. The supported route, ``--policy.phase=residual --policy.base_path=<checkpoint>``,
+    fine-tunes the same residual and keeps the base's statistics (``pinned_base_stats``). Detected
+    as LeRobot's own train config does, by ``--policy.path`` on the command line: a resumed run
+    (``--resume=true --config_path=...``) keeps its saved statistics and passes, and so do
+    ``lerobot-eval`` and ``lerobot-rollout``, which pass no dataset statistics.
+    """
+    if config.phase != "residual" or config.pretrained_path is None or dataset_stats is None:
+        return
+    if parser.get_path_arg("policy") is None:
+        return
+    raise ValueError(
+        f"--policy.path={config.pretrained_path} is an FDP residual checkpoint: fine-tuning it this way "
+        "would re-normalise its frozen base with this dataset's statistics. Fine-tune it with "
+        f"--policy.type=fdp --policy.phase=residual --policy.base_path={config.pretrained_path} "
+        f"'--policy.priority={config.priority}' --policy.composition={config.composition} "
+        f"--policy.zero_layer={config.zero_layer} instead: that fine-tunes its residual over the same "
+        "frozen base and keeps the base's normalisation statistics."
+    )
+
+
+def _comparable(value):
+    """A field's value as compared and shown: tuples as lists, enum members as their values."""
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, dict):
+        return {key: getattr(item, "value", item) for key, item in value.items()}
+    return value

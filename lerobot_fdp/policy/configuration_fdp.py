@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass
 
 import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 from lerobot_fdp.policy import base_checkpoint
-from lerobot_fdp.policy.priority import ModalityPriority, parse_priority
+from lerobot_fdp.policy.priority import ModalityPriority, parse_priority, split_priority
 
 PHASES = ("base", "residual", "cfg")
 COMPOSITIONS = ("blockwise", "output", "poco")
@@ -18,9 +19,9 @@ FINAL_LAYER_INITS = ("gaussian", "zero")
 BASE_SELECTIONS = ("last", "validation")
 DTYPES = ("float32", "bfloat16", "float16")
 
-# The defaults of the fields the frozen base defines (the paper's DiT-S and noise schedule). A field
-# left unset (None) takes this value in the base and cfg phases, and the base checkpoint's value in
-# the residual phase; a value set explicitly must then agree with the base.
+# The defaults of the fields the frozen base defines (the paper's DiT-S, noise schedule and
+# normalisation). A field left unset (None) takes this value in the base and cfg phases, and the base
+# checkpoint's value in the residual phase; a value set explicitly must then agree with the base.
 BASE_DEFAULTS = {
     "n_obs_steps": 2,
     "horizon": 16,
@@ -38,6 +39,12 @@ BASE_DEFAULTS = {
     "beta_end": 0.02,
     "clip_sample": True,
     "clip_sample_range": 1.0,
+    "normalization_mapping": {
+        "VISUAL": NormalizationMode.MEAN_STD,
+        "STATE": NormalizationMode.MIN_MAX,
+        "ENV": NormalizationMode.MIN_MAX,
+        "ACTION": NormalizationMode.MIN_MAX,
+    },
 }
 
 
@@ -69,7 +76,9 @@ class FDPConfig(PreTrainedConfig):
         horizon: *Base-defined* [16]. Length of the predicted action chunk.
         n_action_steps: Actions of each chunk executed before the next chunk is sampled; at most
             ``horizon - n_obs_steps + 1``.
-        normalization_mapping: ``FeatureType`` name -> ``NormalizationMode`` for LeRobot's normaliser.
+        normalization_mapping: *Base-defined* [VISUAL: MEAN_STD, STATE, ENV and ACTION: MIN_MAX].
+            ``FeatureType`` name -> ``NormalizationMode`` for LeRobot's normaliser. The frozen base
+            must see its inputs normalised as in its training, so a residual phase takes the base's.
         priority: The modality order, ``prioritised>rest`` (e.g. ``prop>vision``, ``vision>tactile``;
             see ``lerobot_fdp.policy.priority``). One group (``prop,vision``) conditions one model on
             everything. Within a group, features are concatenated in the order written.
@@ -135,14 +144,7 @@ class FDPConfig(PreTrainedConfig):
     horizon: int | None = None
     n_action_steps: int = 8
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.MEAN_STD,
-            "STATE": NormalizationMode.MIN_MAX,
-            "ENV": NormalizationMode.MIN_MAX,
-            "ACTION": NormalizationMode.MIN_MAX,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] | None = None
 
     # Factorisation.
     priority: str = "prop>*"
@@ -207,6 +209,7 @@ class FDPConfig(PreTrainedConfig):
         if self.final_layer_init is not None:
             _check_choice("final_layer_init", self.final_layer_init, FINAL_LAYER_INITS)
         self._check_precision()
+        split_priority(self.priority)  # syntax only: the keys are checked against the features later
         if not 0.0 <= self.cfg_drop_prob < 1.0:
             raise ValueError(f"--policy.cfg_drop_prob={self.cfg_drop_prob} must be in [0, 1).")
         if self.phase == "residual":
@@ -222,7 +225,7 @@ class FDPConfig(PreTrainedConfig):
                 raise ValueError(f"--policy.base_path is read in the residual phase only; phase={self.phase}.")
             for name, default in BASE_DEFAULTS.items():
                 if getattr(self, name) is None:
-                    setattr(self, name, default)
+                    setattr(self, name, copy.deepcopy(default))
         if not self.needs_base_architecture:
             self.check_architecture()
 

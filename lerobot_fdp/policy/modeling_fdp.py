@@ -3,11 +3,10 @@
 Shapes: ``B`` batch, ``T = n_obs_steps``, ``H = horizon``, ``A`` action dim.
 """
 
-from __future__ import annotations
-
 from collections import deque
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
+from typing import Self
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -21,7 +20,7 @@ from torch import Tensor
 
 from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
 from lerobot_fdp.nn.conditional_dit import ConditionalDiT
-from lerobot_fdp.policy.base_checkpoint import load_base
+from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.policy.validation import ValidationLoss, validation_draws, write_validation_loss
@@ -35,6 +34,10 @@ class FDPPolicy(PreTrainedPolicy):
     name = "fdp"
 
     def __init__(self, config: FDPConfig, **kwargs):
+        """``kwargs``: what ``make_policy`` passes (``dataset_stats``, ``dataset_meta``); only read
+        to refuse ``lerobot-train --policy.path=<residual checkpoint>`` (see
+        ``base_checkpoint.refuse_generic_fine_tuning``)."""
+        refuse_generic_fine_tuning(config, kwargs.get("dataset_stats"))
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -166,7 +169,7 @@ class FDPPolicy(PreTrainedPolicy):
         else:
             self._ema.step(parameters)
 
-    def train(self, mode: bool = True) -> FDPPolicy:
+    def train(self, mode: bool = True) -> Self:
         """Eval mode swaps the EMA weights in; train mode swaps the trained ones back. The
         frozen base always stays in eval mode."""
         super().train(mode)
@@ -227,15 +230,18 @@ class FDPPolicy(PreTrainedPolicy):
         parameters, so in the residual phase the loss is ``||eps - eps_theta - eps_phi||^2``."""
         config = self.config
         if config.phase == "cfg":
-            batch = x.shape[0]
-            drop = {
-                key: torch.rand(batch, device=x.device) < config.cfg_drop_prob
-                for key in self.deprioritized_keys
-            }
-            return self.base(x, timesteps, self.base.encode(observations, drop))
+            return self.base(x, timesteps, self.base.encode(observations, self._cfg_drop(x.shape[0], x.device)))
         if config.phase == "residual" and config.composition == "poco":
             return self.residual(x, timesteps, self.residual.encode(observations))
         return self._predicted_noise(x, timesteps, self._context(observations))
+
+    def _cfg_drop(self, batch: int, device: torch.device) -> dict[str, Tensor]:
+        """CFG training's drop mask: one draw per sample, shared by every de-prioritised key, so a
+        sample is conditioned on all modalities or, with probability ``cfg_drop_prob``, on the
+        prioritised group alone (the two conditions sampling composes), never on part of the group.
+        {key: (B,) bool}."""
+        dropped = torch.rand(batch, device=device) < self.config.cfg_drop_prob  # (B,)
+        return dict.fromkeys(self.deprioritized_keys, dropped)
 
     def _sample(self, observations: dict[str, Tensor], noise: Tensor | None) -> Tensor:
         """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A).

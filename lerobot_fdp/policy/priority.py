@@ -17,6 +17,9 @@ alias           feature keys
 ==============  =========================================================
 
 A single group (``prop,vision``) conditions one model on everything: the DP-DiT baseline.
+
+``split_priority`` checks the syntax alone, when the config is parsed; ``parse_priority`` resolves
+the entries to keys once the dataset's features are known.
 """
 
 from __future__ import annotations
@@ -55,27 +58,49 @@ class ModalityPriority:
         return tuple(key for group in self.groups for key in group)
 
 
-def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
-    """Resolve ``spec`` against the dataset's input feature keys ``available``.
+FLAG = "--policy.priority"
+EXPECTED = (
+    "expected 'prioritised>rest' (one '>' at most), each group comma-joined aliases "
+    f"({', '.join(ALIASES)}) or feature keys ({OBS_PREFIX}<name>), e.g. 'prop>vision'"
+)
 
-    Raises ``ValueError`` naming the offending entry and the available keys for an unknown
-    alias or key, an empty group, a key in two groups, more than two groups, or a modality
-    the dataset lacks.
-    """
-    available = list(available)
-    shown = ", ".join(available) or "(none)"
+
+def split_priority(spec: str) -> tuple[tuple[str, ...], ...]:
+    """The entries of each group of ``spec``, checked for syntax only, so that it can run while the
+    config is parsed, before any dataset is open: at most two groups, no empty group or entry, and
+    every entry an alias or a feature key. Raises ``ValueError`` naming ``--policy.priority`` and
+    the expected form. Whether the keys exist is ``parse_priority``'s concern."""
     raw_groups = [group.strip() for group in spec.split(">")]
     if len(raw_groups) > 2:
         raise ValueError(
-            f"Priority '{spec}' has {len(raw_groups)} groups; FDP factorises the score into a "
-            "prioritised group and the rest, so use at most one '>' (join modalities with ',')."
+            f"{FLAG}='{spec}' has {len(raw_groups)} groups; FDP factorises the score into a prioritised "
+            f"group and the rest, so use at most one '>' (join modalities with ','): {EXPECTED}."
         )
-    entries_per_group = []
+    groups = []
     for index, group in enumerate(raw_groups):
-        entries = [entry.strip() for entry in group.split(",")]
+        entries = tuple(entry.strip() for entry in group.split(","))
         if not group or any(not entry for entry in entries):
-            raise ValueError(f"Priority '{spec}': group {index + 1} is empty. Available keys: {shown}.")
-        entries_per_group.append(entries)
+            raise ValueError(f"{FLAG}='{spec}': group {index + 1} is empty; {EXPECTED}.")
+        for entry in entries:
+            if entry not in ALIASES and not entry.startswith(OBS_PREFIX):
+                raise ValueError(f"{FLAG}='{spec}': unknown modality '{entry}'; {EXPECTED}.")
+        groups.append(entries)
+    return tuple(groups)
+
+
+def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
+    """Resolve ``spec`` against the dataset's input feature keys ``available``.
+
+    Raises ``ValueError`` naming the offending entry and the available keys for a syntax error
+    (``split_priority``), a feature key the dataset lacks, an alias matching none of its
+    features, or a key in two groups.
+    """
+    available = list(available)
+    shown = ", ".join(available) or "(none)"
+    try:
+        entries_per_group = split_priority(spec)
+    except ValueError as error:
+        raise ValueError(f"{error} Available keys: {shown}.") from None
 
     named = set()  # keys claimed by explicit entries; '*' takes what is left
     for entries in entries_per_group:
@@ -93,13 +118,13 @@ def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
                 expanded = _expand(entry, available, spec)
             if not expanded:
                 raise ValueError(
-                    f"Priority '{spec}': '{entry}' matches no input feature of the dataset. "
+                    f"{FLAG}='{spec}': '{entry}' matches no input feature of the dataset. "
                     f"Available keys: {shown}."
                 )
             for key in expanded:
                 if key in owner and owner[key] != index:
                     raise ValueError(
-                        f"Priority '{spec}': '{key}' is in group {owner[key] + 1} and group {index + 1}; "
+                        f"{FLAG}='{spec}': '{key}' is in group {owner[key] + 1} and group {index + 1}; "
                         f"each modality belongs to exactly one group. Available keys: {shown}."
                     )
                 owner[key] = index
@@ -110,19 +135,15 @@ def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
 
 
 def _expand(entry: str, available: list[str], spec: str) -> list[str]:
+    """The keys of ``available`` that an entry other than ``*`` names (its syntax already checked)."""
     if entry in _EXACT_ALIASES:
         key = _EXACT_ALIASES[entry]
         return [key] if key in available else []
     if entry in _PREFIX_ALIASES:
         return [key for key in available if key.startswith(_PREFIX_ALIASES[entry])]
-    if entry.startswith(OBS_PREFIX):
-        if entry not in available:
-            raise ValueError(
-                f"Priority '{spec}': feature key '{entry}' is not an input of the dataset. "
-                f"Available keys: {', '.join(available) or '(none)'}."
-            )
-        return [entry]
-    raise ValueError(
-        f"Priority '{spec}': unknown modality '{entry}'. Use an alias ({', '.join(ALIASES)}) "
-        f"or a feature key. Available keys: {', '.join(available) or '(none)'}."
-    )
+    if entry not in available:
+        raise ValueError(
+            f"{FLAG}='{spec}': feature key '{entry}' is not an input of the dataset. "
+            f"Available keys: {', '.join(available) or '(none)'}."
+        )
+    return [entry]

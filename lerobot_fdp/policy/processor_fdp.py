@@ -19,7 +19,9 @@ def make_fdp_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """LeRobot's default pipelines. In the residual phase the action and every feature the base
-    checkpoint was trained on are normalised with the base's statistics, not this dataset's
-    (``base_checkpoint.pinned_base_stats``)."""
+    """LeRobot's default pipelines. In the residual phase they normalise with the base's
+    ``normalization_mapping`` (a base-defined field, adopted here if the policy has not been built
+    yet), and the action and every feature the base checkpoint was trained on with the base's
+    statistics, not this dataset's (``base_checkpoint.pinned_base_stats``)."""
+    config.adopt_base_architecture()
     return make_default_pre_post_processors(config, pinned_base_stats(config, dataset_stats))
