@@ -12,6 +12,7 @@ it is learnable within the demo's budget on two CPU cores.
     ./demo.sh                                  # the defaults below (runtime: see the README)
     ./demo.sh --steps 200 --episodes 4         # a quick look at the pipeline
 
+DP-DiT's and FDP's pipelines (training, then their evaluations) run side by side, one core each.
 Progress (recording, each training with its loss and the time left, each evaluation) is printed as
 it goes; every command's full output is in the ``.log`` file beside its run folder under ``--root``.
 ``demo.sh`` runs this as a module from the repository root (``python -m examples.demo``), where the
@@ -25,10 +26,12 @@ import json
 import os
 import re
 import time
+from concurrent.futures import Future
 from pathlib import Path
 
-# Two intra-op threads per step: the demo runs one training or evaluation at a time.
-os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
+# DP-DiT and FDP train side by side, one core each with in-process data loading: on 2 cores that
+# is ~1.5x the throughput of one run at a time with two threads and loader workers.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from benchmarks.runner import LABELS, Budget, Runner, Task  # noqa: E402
 
@@ -37,7 +40,10 @@ TRAIN_LOSS = re.compile(r"step:\S+ .*loss:([\d.]+)")  # lerobot-train's log line
 
 
 class ProgressPrinter:
-    """Turns the steps' output into a few lines: one per 20% of a progress bar, with the latest loss."""
+    """Turns the steps' output into a few lines: one per 20% of the bars that measure a whole step
+    (the recorder's episodes, lerobot-train's steps, lerobot-eval's batches), with the latest loss."""
+
+    UNITS = (("Training", "steps"), ("Stepping through eval batches", "evaluation batches"), ("success=", "episodes"))
 
     def __init__(self, every_percent: int = 20):
         self.every = every_percent
@@ -48,7 +54,8 @@ class ProgressPrinter:
         if loss := TRAIN_LOSS.search(line):
             self.loss[label] = loss.group(1)
         bar = PROGRESS_BAR.search(line)
-        if not bar:
+        unit = next((unit for marker, unit in self.UNITS if marker in line), None)
+        if not bar or not unit:  # inner bars (an episode's env steps, datasets' maps) are left to the log
             return
         done, total, elapsed, left = bar.groups()
         percent = 100 * int(done) // max(int(total), 1)
@@ -57,7 +64,6 @@ class ProgressPrinter:
             return
         self.shown[label] = mark
         loss = f", loss {self.loss[label]}" if label in self.loss else ""
-        unit = "steps" if "Training" in line else "batches"
         print(f"      {label}: {done}/{total} {unit}{loss}, {elapsed} elapsed, ~{left} left", flush=True)
 
 
@@ -69,19 +75,21 @@ def main() -> None:
     parser.add_argument("--placement", default="narrow", help="narrow | default | wide | a factor")
     parser.add_argument("--camera", default="corner2")
     parser.add_argument("--demos", type=int, default=25)
-    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--steps", type=int, default=450)
     parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--episode-length", type=int, default=200,
+                        help="steps before an episode counts as failed (the expert needs ~60 on narrow push)")
     parser.add_argument("--shift", default="occlusion", choices=("color", "distractor", "occlusion"))
     args = parser.parse_args()
 
     started = time.time()
     budget = Budget(steps=args.steps, batch_size=32, dim_model=128, n_layers=4, n_heads=4, lr=5e-4,
                     warmup_steps=min(50, args.steps // 5), eval_episodes=args.episodes,
-                    eval_batch=min(args.episodes, 10), num_workers=2)
+                    eval_batch=min(args.episodes, 20), num_workers=0)
     runner = Runner(args.root, budget, verbose=False, progress=ProgressPrinter())
     priority = "prop>vision"
     task = Task(args.env, args.task, cameras=args.camera, image_size=64, priorities=(priority,),
-                placement=args.placement)
+                episode_length=args.episode_length, placement=args.placement)
 
     def phase(text: str) -> None:
         print(f"[{(time.time() - started) / 60:4.1f} min] {text}", flush=True)
@@ -91,28 +99,47 @@ def main() -> None:
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     run_dir = args.root / task.folder / f"{args.demos}demos" / "seed0"
 
-    phase(f"training DP-DiT (prop + vision jointly), {args.steps} steps at batch 32 over {frames} frames")
-    checkpoints = {"dp_dit": runner.train_method(task, data, run_dir, "dp_dit", priority)}
-    phase(f"training FDP {priority}: the proprioception base, then the vision residual over it ({args.steps} steps each)")
-    checkpoints["fdp_blockwise"] = runner.train_method(task, data, run_dir, "fdp_blockwise", priority)
-    fdp_config = json.loads((checkpoints["fdp_blockwise"] / "config.json").read_text())
-    checkpoints = {"fdp_base": Path(fdp_config["base_source"]), **checkpoints}
+    shifts = ("none", args.shift)
+    rows: dict[tuple[str, str], str] = {}
 
-    rows = {}
-    for shift in ("none", args.shift):
-        for name, checkpoint in checkpoints.items():
-            phase(f"lerobot-eval: {name} on the {'default scene' if shift == 'none' else shift + ' shift'}, "
-                  f"{args.episodes} episodes")
-            overall = runner.evaluate(task, checkpoint, run_dir / "eval" / f"{name}-{shift}", shift)
-            rows[name, shift] = overall["pc_success"]
-            print(f"      {name}, {shift}: {overall['pc_success']:.0f}% success", flush=True)
+    def evaluate(name: str, checkpoint: Path, shift: str) -> None:
+        scene = "the default scene" if shift == "none" else f"the {shift} shift"
+        phase(f"lerobot-eval: {name} on {scene}, {args.episodes} episodes")
+        overall = runner.evaluate(task, checkpoint, run_dir / "eval" / f"{name}-{shift}", shift)
+        rows[name, shift] = f"{overall['pc_success']:.0f}%"
+        phase(f"{name} on {scene}: {rows[name, shift]} success")
+
+    dp_dit_checkpoint: Future[Path] = Future()
+
+    def dp_dit() -> None:
+        try:
+            dp_dit_checkpoint.set_result(runner.train_method(task, data, run_dir, "dp_dit", priority))
+        except BaseException as error:
+            dp_dit_checkpoint.set_exception(error)
+            raise
+        evaluate("dp_dit", dp_dit_checkpoint.result(), "none")
+
+    def fdp() -> None:
+        checkpoint = runner.train_method(task, data, run_dir, "fdp_blockwise", priority)
+        base = Path(json.loads((checkpoint / "config.json").read_text())["base_source"])
+        evaluate("fdp_base", base, "none")  # it reads no image: a camera shift leaves its episodes as they were
+        for shift in shifts:
+            evaluate("fdp_blockwise", checkpoint, shift)
+        # FDP's two networks train faster than DP-DiT's ResNet: this core then takes DP-DiT's other scene
+        evaluate("dp_dit", dp_dit_checkpoint.result(), args.shift)
+
+    phase(f"training, side by side on one core each, {args.steps} steps at batch 32 over {frames} frames: DP-DiT "
+          f"(prop + vision jointly) and FDP {priority} (the proprioception base, then the vision residual over it)")
+    runner.run_parallel(lambda unit: unit(), [(dp_dit,), (fdp,)], jobs=2)
+    rows["fdp_base", args.shift] = f"{rows['fdp_base', 'none']} (reads no image)"
 
     labels = {**LABELS, "fdp_base": "FDP base alone (prop only)", "fdp_blockwise": f"FDP blockwise ({priority})"}
     print(f"\n{args.env} {args.task}, {args.placement} placement, {args.demos} demos, {args.steps} steps per network, "
-          f"{args.episodes} lerobot-eval episodes per cell (env seeds from {budget.test_seed})")
+          f"{args.episodes} lerobot-eval episodes of at most {args.episode_length} steps per cell "
+          f"(env seeds from {budget.test_seed})")
     print(f"| policy | default scene | {args.shift} |\n|---|---:|---:|")
-    for name in checkpoints:
-        print(f"| {labels[name]} | {rows[name, 'none']:.0f}% | {rows[name, args.shift]:.0f}% |")
+    for name in ("fdp_base", "dp_dit", "fdp_blockwise"):
+        print(f"| {labels[name]} | {rows[name, 'none']} | {rows[name, args.shift]} |")
     print(f"\nTotal wall time: {(time.time() - started) / 60:.1f} min; runs and logs under {args.root}/")
 
 
