@@ -7,7 +7,8 @@ which training seeds were drawn, and which episodes each seed was evaluated on. 
 resamples both: seeds with replacement, then, for every drawn seed, each policy's episodes with
 replacement (a binomial draw at that seed's success rate, which is what resampling its Bernoulli
 episode outcomes gives). The interval is the 2.5 and 97.5 percentiles of the resampled mean
-difference.
+difference. A cell at 0% (or 100%) on every seed has no resampled spread: the interval of two such
+cells collapses to a point, the plug-in bootstrap's known limit at the floor.
 
     >>> result = paired_difference({0: (30, 50), 1: (40, 50)}, {0: (20, 50), 1: (10, 50)})
     >>> result["per_seed"], result["mean"]
