@@ -79,7 +79,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--episode-length", type=int, default=200,
                         help="steps before an episode counts as failed (the expert needs ~60 on narrow push)")
-    parser.add_argument("--shift", default="occlusion", choices=("color", "distractor", "occlusion"))
+    parser.add_argument("--shift", default="occlusion", choices=("color", "distractor", "occlusion", "blackout"))
     args = parser.parse_args()
 
     started = time.time()

@@ -31,13 +31,13 @@ def baseline():
     return out
 
 
-@pytest.mark.parametrize("shift", ["color", "distractor", "occlusion"])
+@pytest.mark.parametrize("shift", ["color", "distractor", "occlusion", "blackout"])
 def test_shift_changes_image_not_state(shift, baseline):
     env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, shift=shift,
                        shift_severity=1.0, terminate_on_success=False)
     images, states = _rollout(env, 40)
     np.testing.assert_array_equal(states, baseline[1])
-    assert (images != baseline[0]).any(axis=(1, 2, 3)).sum() >= (1 if shift == "occlusion" else 41)
+    assert (images != baseline[0]).any(axis=(1, 2, 3)).sum() >= (1 if shift in ("occlusion", "blackout") else 41)
     images2, _ = _rollout(env, 40)  # same seed -> same shifted frames
     np.testing.assert_array_equal(images, images2)
     env.close()
@@ -50,6 +50,24 @@ def test_occlusion_is_intermittent(baseline):
     occluded = (images != baseline[0]).any(axis=(1, 2, 3))
     assert 0 < occluded.sum() < len(occluded)
     env.close()
+
+
+def test_blackout_is_one_black_stretch_of_the_stated_length_per_camera(baseline):
+    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, shift="blackout",
+                       shift_severity=0.2, terminate_on_success=False)  # 20 steps
+    images, _ = _rollout(env, 80)
+    black = (images == 0).all(axis=(1, 2, 3))
+    steps = np.flatnonzero(black)
+    assert len(steps) == 20 and (np.diff(steps) == 1).all() and steps[0] < 50  # one stretch, from a step < 50
+    np.testing.assert_array_equal(images[~black], baseline_frames(80)[~black])  # the rest untouched
+    env.close()
+
+
+def baseline_frames(steps):
+    env = AdroitFDPEnv("door", cameras=("front",), image_height=64, image_width=64, terminate_on_success=False)
+    images, _ = _rollout(env, steps)
+    env.close()
+    return images
 
 
 @pytest.mark.parametrize(

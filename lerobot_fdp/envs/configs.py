@@ -95,7 +95,7 @@ class AdroitEnvConfig(_FDPSimEnvConfig):
 
     ``--env.cameras=top,front`` (valid: top, front, wide, corner; default none: state-only),
     ``--env.image_size=96``, ``--env.episode_length=475`` (the paper's max length; 0 means 475),
-    ``--env.shift=none|color|distractor|occlusion``, ``--env.shift_severity=1.0``,
+    ``--env.shift=none|color|distractor|occlusion|blackout``, ``--env.shift_severity=1.0``,
     ``--env.placement=narrow|default|wide`` (door and relocate: the door's / ball's and target's range).
     """
 

@@ -13,6 +13,10 @@ rendered image. ``qpos``/``qvel`` trajectories are identical with and without a 
   event starts with probability ``0.1 * severity`` (when none is active) and lasts 5-15 steps; during
   an event the frame is blanked (black) or a random-colour rectangle covering ``min(0.9, 0.4 +
   0.3 * severity)`` of each side is pasted over it. Each camera has its own events.
+- ``blackout``: the camera stops delivering images for one long stretch per episode, as an unplugged
+  or failed camera does: from a random step in [0, 50) it returns all-black frames for
+  ``max(1, round(100 * severity))`` steps (each camera its own stretch). Occlusion is short and
+  frequent; blackout is one failure long enough to last many action chunks.
 
 Seeding: ``reset(seed)`` with the episode seed makes the shift reproducible; ``reset(None)`` continues
 the shift's own random stream.
@@ -190,7 +194,31 @@ class OcclusionShift(VisualShift):
         return out
 
 
-_SHIFT_CLASSES = {cls.name: cls for cls in (VisualShift, ColorShift, DistractorShift, OcclusionShift)}
+class BlackoutShift(VisualShift):
+    name = "blackout"
+
+    def _on_reset(self) -> None:
+        self._episode_seed = int(self.rng.integers(2**31))
+        self._t = 0
+        self._stretch: dict[str, range] = {}  # camera -> the steps it is black
+
+    def step(self) -> None:
+        self._t += 1
+
+    def blacked_out(self, camera: str) -> bool:
+        """Whether ``camera`` delivers nothing at the current step (a function of episode seed, camera, step)."""
+        stretch = self._stretch.get(camera)
+        if stretch is None:
+            rng = np.random.default_rng([self._episode_seed, zlib.crc32(camera.encode())])
+            start = int(rng.integers(0, 50))
+            stretch = self._stretch[camera] = range(start, start + max(1, round(100 * self.severity)))
+        return self._t in stretch
+
+    def edit_image(self, image: np.ndarray, camera: str) -> np.ndarray:
+        return np.zeros_like(image) if self.blacked_out(camera) else image
+
+
+_SHIFT_CLASSES = {cls.name: cls for cls in (VisualShift, ColorShift, DistractorShift, OcclusionShift, BlackoutShift)}
 
 
 def check_shift(name: str) -> str:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-SHIFTS = ("none", "color", "distractor", "occlusion")
+SHIFTS = ("none", "color", "distractor", "occlusion", "blackout")
 
 # Placement range: how far the task's objects and goals may lie from the centre of the suite's own
 # randomisation range, as a factor of its half-width (``default`` is the suite's range unchanged).

@@ -66,7 +66,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--output", required=True, help="dataset folder to create (must not exist)")
     p.add_argument("--repo-id", default=None, help="default: local/<task>")
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
-    p.add_argument("--shift", default="none", help="none|color|distractor|occlusion")
+    p.add_argument("--shift", default="none", help="none|color|distractor|occlusion|blackout")
     p.add_argument("--shift-severity", type=float, default=1.0)
     p.add_argument(
         "--placement", default="default",
