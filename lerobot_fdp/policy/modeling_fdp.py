@@ -1,8 +1,17 @@
 """FDPPolicy: Factorized Diffusion Policies as a LeRobot ``PreTrainedPolicy``.
 
 Shapes: ``B`` batch, ``T = n_obs_steps``, ``H = horizon``, ``A`` action dim.
+
+Training state beyond LeRobot's (``fdp_training_state.safetensors`` next to ``model.safetensors``,
+which holds the EMA weights for inference): the trained (raw) weights and the EMA shadow of the
+trainable parameters, the EMA's step, the count of training steps and the seed of the training
+draws. ``lerobot-train --resume=true`` restores it, so a resumed run continues exactly. Training
+draws (noise, timestep, CFG drop; the image crop) are keyed by ``(seed, step, frame index)``, not
+drawn from the global RNG, so they do not depend on how many processes share a batch or on the
+draws LeRobot's data loader makes when a run resumes.
 """
 
+import logging
 from collections import deque
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
@@ -13,9 +22,12 @@ import torch.nn.functional as F  # noqa: N812
 import torchvision.transforms.v2 as transforms
 from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.training_utils import EMAModel
+from lerobot.configs import parser
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
@@ -23,7 +35,17 @@ from lerobot_fdp.nn.conditional_dit import ConditionalDiT
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.model_card import build_model_card
-from lerobot_fdp.policy.validation import ValidationLoss, validation_draws, write_validation_loss
+from lerobot_fdp.policy.validation import (
+    ValidationLoss,
+    frame_keys,
+    frame_validation_draws,
+    keyed_generator,
+    validation_draws,
+    write_validation_loss,
+)
+
+TRAINING_STATE_FILE = "fdp_training_state.safetensors"
+TRAINING_STATE_FORMAT = "1"
 
 
 class FDPPolicy(PreTrainedPolicy):
@@ -45,6 +67,11 @@ class FDPPolicy(PreTrainedPolicy):
         self._ema_active = False
         self._validation = ValidationLoss()
         self._compiled_denoiser = None
+        self._train_steps = 0  # training-mode forward calls: the step that keys the training draws
+        # The seed of the training draws: the process's torch seed (lerobot-train's --seed, the same on
+        # every process), read without consuming the global RNG.
+        self._draw_seed = torch.initial_seed()
+        self._saving_for_hub = False
 
         priority = config.resolved_priority
         features = config.input_features
@@ -116,24 +143,60 @@ class FDPPolicy(PreTrainedPolicy):
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, None]:
-        """Denoising loss on a batch with actions (B, H, A) and observations (B, T, ...)."""
-        observations = self._observations(batch)
+        """Denoising loss on a batch with actions (B, H, A) and observations (B, T, ...).
+
+        With the dataset's frame ``index`` in the batch (every ``lerobot-train`` batch), each sample's
+        noise, timestep and CFG drop come from a generator keyed by ``(seed, step, frame)`` and the
+        image crop from one keyed by ``(seed, step)``; without it, from the global RNG.
+        """
         actions = batch[ACTION]
-        _check_finite({ACTION: actions})
+        keys = frame_keys(batch)
+        if keys is not None and len(keys) != actions.shape[0]:
+            keys = None
+        uniforms = None
         if self.training:
-            noise = torch.randn_like(actions)
-            timesteps = torch.randint(
-                0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
-            )
+            step_generator = None if keys is None else keyed_generator(self._draw_seed, self._train_steps, 0)
+            observations = self._observations(batch, crop_generator=step_generator)
+            _check_finite({ACTION: actions})
+            if keys is None:
+                noise = torch.randn_like(actions)
+                timesteps = torch.randint(
+                    0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
+                )
+            else:
+                noise, timesteps, uniforms = self._keyed_draws(actions, keys)
+            self._train_steps += 1
         else:  # lerobot-train's held-out evaluation (--dataset.eval_split): the same draws every round
-            noise, timesteps = validation_draws(actions, self.config.num_train_timesteps, self._validation.batches)
+            observations = self._observations(batch)
+            _check_finite({ACTION: actions})
+            if keys is None:
+                noise, timesteps = validation_draws(actions, self.config.num_train_timesteps, self._validation.batches)
+            else:
+                noise, timesteps = frame_validation_draws(actions, self.config.num_train_timesteps, keys)
         noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
         with self._autocast():
-            predicted = self._training_noise(noisy_actions, timesteps, observations)
+            predicted = self._training_noise(noisy_actions, timesteps, observations, uniforms)
         loss = F.mse_loss(predicted.float(), noise, reduction="none").mean(dim=(1, 2))
         if not self.training:
-            self._validation.add(loss.mean())
+            self._validation.add(loss, keys)
         return (loss.mean() if reduction == "mean" else loss), None
+
+    def _keyed_draws(self, actions: Tensor, keys: list[tuple[int, int]]) -> tuple[Tensor, Tensor, Tensor]:
+        """Noise (B, H, A), timesteps (B,) and CFG-drop uniforms (B,) of one training step, each
+        sample's from a generator keyed by ``(seed, step, frame)``: a frame gets the same draws
+        whichever process and batch position it lands in."""
+        noise, timesteps, uniforms = [], [], []
+        for dataset_index, frame in keys:
+            generator = keyed_generator(self._draw_seed, self._train_steps, 1, dataset_index, frame)
+            noise.append(torch.randn(actions.shape[1:], generator=generator))
+            timesteps.append(torch.randint(0, self.config.num_train_timesteps, (1,), generator=generator))
+            uniforms.append(torch.rand((1,), generator=generator))
+        device = actions.device
+        return (
+            torch.stack(noise).to(device=device, dtype=actions.dtype),
+            torch.cat(timesteps).to(device),
+            torch.cat(uniforms).to(device),
+        )
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -156,6 +219,19 @@ class FDPPolicy(PreTrainedPolicy):
         if not self._queues[ACTION]:
             self._queues[ACTION].extend(self.predict_action_chunk(batch, noise=noise).transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+    @torch.no_grad()
+    def validation_loss(self, batches) -> float:
+        """The held-out loss of the EMA weights over preprocessed ``batches``, scored in this process as
+        one of lerobot-train's evaluation rounds is (the value ``validation.json`` records)."""
+        was_training = self.training
+        self.eval()
+        self._validation.close_round()  # nothing pending
+        for batch in batches:
+            self.forward(batch)
+        self._validation.close_round()
+        self.train(was_training)
+        return self._validation.last
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: advance the EMA of the weights."""
@@ -181,10 +257,107 @@ class FDPPolicy(PreTrainedPolicy):
         return self
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """``model.safetensors`` holds the EMA weights; a trained policy adds its training state
+        (``TRAINING_STATE_FILE``), except in a hub upload (``push_model_to_hub``: an inference
+        artefact) and under FSDP (``state_dict`` given: the local parameters are shards)."""
         with self._ema_weights():
             super()._save_pretrained(save_directory, state_dict=state_dict)
         if self._validation.last is not None:
             write_validation_loss(save_directory, self._validation.last)
+        if state_dict is None and not self._saving_for_hub and (self._train_steps or self._ema is not None):
+            self._save_training_state(Path(save_directory) / TRAINING_STATE_FILE)
+
+    def push_model_to_hub(self, *args, **kwargs):
+        self._saving_for_hub = True
+        try:
+            return super().push_model_to_hub(*args, **kwargs)
+        finally:
+            self._saving_for_hub = False
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, training_state: bool | None = None, **kwargs) -> Self:
+        """LeRobot's loader (the EMA weights of ``model.safetensors``), then, when resuming, the
+        training state saved next to them.
+
+        ``training_state=None`` restores it when lerobot-train resumes a run: ``make_policy`` passes
+        the dataset's statistics (a training run) and ``--policy.path`` is not on the command line
+        (``lerobot-train --resume=true --config_path=...``; ``--policy.path`` fine-tunes the saved
+        EMA weights with a fresh EMA and optimizer instead). lerobot-eval and plain
+        ``from_pretrained`` calls pass no statistics and load the EMA weights alone.
+        """
+        policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        if training_state is None:
+            training_state = kwargs.get("dataset_stats") is not None and parser.get_path_arg("policy") is None
+        if training_state:
+            path = Path(pretrained_name_or_path) / TRAINING_STATE_FILE
+            if path.is_file():
+                policy._load_training_state(path)
+            else:
+                logging.warning(
+                    "FDP: no %s in '%s': training continues from its EMA weights with a fresh EMA.",
+                    TRAINING_STATE_FILE,
+                    pretrained_name_or_path,
+                )
+        return policy
+
+    def _trainable_names(self) -> list[str]:
+        return [name for name, p in self.named_parameters() if p.requires_grad]
+
+    def _save_training_state(self, path: Path) -> None:
+        """Raw weights and EMA shadow of the trainable parameters only (a residual's frozen base is in
+        ``model.safetensors``), with the EMA step, the training step and the draw seed."""
+        metadata = {
+            "format": TRAINING_STATE_FORMAT,
+            "train_steps": str(self._train_steps),
+            "draw_seed": str(self._draw_seed),
+        }
+        tensors = {}
+        if self._ema is not None:
+            parameters = self._trainable_parameters()
+            raw = self._ema.temp_stored_params if self._ema_active else parameters
+            for name, weight, shadow in zip(self._trainable_names(), raw, self._ema.shadow_params, strict=True):
+                tensors[f"raw.{name}"] = weight.detach().cpu().contiguous()
+                tensors[f"ema.{name}"] = shadow.detach().cpu().contiguous()
+            metadata["ema_step"] = str(self._ema.optimization_step)
+        save_file(tensors, str(path), metadata=metadata)
+
+    def _load_training_state(self, path: Path) -> None:
+        """Restore what ``_save_training_state`` wrote: the EMA (shadow and step) and the raw weights,
+        which go into the parameters when the policy next enters train mode (in eval mode the EMA
+        weights, those of ``model.safetensors``, stay in)."""
+        with safe_open(str(path), framework="pt") as handle:
+            metadata = handle.metadata() or {}
+        tensors = load_file(str(path))
+        self._train_steps = int(metadata.get("train_steps", 0))
+        self._draw_seed = int(metadata.get("draw_seed", self._draw_seed))
+        names, parameters = self._trainable_names(), self._trainable_parameters()
+        saved = {key.split(".", 1)[1] for key in tensors if key.startswith("raw.")}
+        if saved and saved != set(names):
+            raise ValueError(
+                f"{path} does not fit this policy's trainable parameters: missing {sorted(set(names) - saved)}, "
+                f"unexpected {sorted(saved - set(names))}."
+            )
+        if not saved:
+            return
+        raw = [tensors[f"raw.{name}"] for name in names]
+        self._set_ema_weights(False)
+        if not self.config.use_ema or "ema_step" not in metadata:
+            with torch.no_grad():
+                for parameter, weight in zip(parameters, raw, strict=True):
+                    parameter.copy_(weight)
+            return
+        self._ema = EMAModel(
+            parameters, decay=self.config.ema_decay, use_ema_warmup=True, power=self.config.ema_power
+        )
+        self._ema.shadow_params = [
+            tensors[f"ema.{name}"].to(device=p.device, dtype=p.dtype) for name, p in zip(names, parameters, strict=True)
+        ]
+        self._ema.optimization_step = int(metadata["ema_step"])
+        with torch.no_grad():
+            for parameter, weight in zip(parameters, raw, strict=True):
+                parameter.copy_(weight)
+        self._ema_active = False
+        self._set_ema_weights(not self.training)  # eval mode: the EMA weights in, the raw ones stored
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         return build_model_card(self.config, dataset_repo_id, license=license, tags=tags)
@@ -214,33 +387,42 @@ class FDPPolicy(PreTrainedPolicy):
             return self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
         if config.phase == "cfg":
             both = self.base(
-                torch.cat([x, x]), torch.cat([timesteps, timesteps]), torch.cat([base_cond, other]), modulations=base_mod
+                torch.cat([x, x]),
+                torch.cat([timesteps, timesteps]),
+                torch.cat([base_cond, other]),
+                modulations=base_mod,
             )  # (2B, H, A)
             full, prioritized = both.chunk(2)  # 2 x (B, H, A)
             return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized  # (B, H, A)
         if config.composition == "blockwise":
             block_residuals = self.residual(x, timesteps, other)  # n_layers x (B, H, D)
-            return self.base(x, timesteps, base_cond, block_residuals=block_residuals, modulations=base_mod)  # (B, H, A)
+            # (B, H, A)
+            return self.base(x, timesteps, base_cond, block_residuals=block_residuals, modulations=base_mod)
         weight = config.poco_weight if config.composition == "poco" else 1.0
         eps_base = self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
         return eps_base + weight * self.residual(x, timesteps, other, modulations=residual_mod)  # (B, H, A)
 
-    def _training_noise(self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor]) -> Tensor:
+    def _training_noise(
+        self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor], uniforms: Tensor | None = None
+    ) -> Tensor:
         """The prediction the loss compares with the true noise. The frozen base has no trainable
-        parameters, so in the residual phase the loss is ``||eps - eps_theta - eps_phi||^2``."""
+        parameters, so in the residual phase the loss is ``||eps - eps_theta - eps_phi||^2``.
+        ``uniforms``: (B,) keyed draws for CFG's drop (else the global RNG)."""
         config = self.config
         if config.phase == "cfg":
-            return self.base(x, timesteps, self.base.encode(observations, self._cfg_drop(x.shape[0], x.device)))
+            drop = self._cfg_drop(x.shape[0], x.device, uniforms)
+            return self.base(x, timesteps, self.base.encode(observations, drop))
         if config.phase == "residual" and config.composition == "poco":
             return self.residual(x, timesteps, self.residual.encode(observations))
         return self._predicted_noise(x, timesteps, self._context(observations))
 
-    def _cfg_drop(self, batch: int, device: torch.device) -> dict[str, Tensor]:
+    def _cfg_drop(self, batch: int, device: torch.device, uniforms: Tensor | None = None) -> dict[str, Tensor]:
         """CFG training's drop mask: one draw per sample, shared by every de-prioritised key, so a
         sample is conditioned on all modalities or, with probability ``cfg_drop_prob``, on the
         prioritised group alone (the two conditions sampling composes), never on part of the group.
         {key: (B,) bool}."""
-        dropped = torch.rand(batch, device=device) < self.config.cfg_drop_prob  # (B,)
+        uniforms = torch.rand(batch, device=device) if uniforms is None else uniforms  # (B,)
+        dropped = uniforms < self.config.cfg_drop_prob  # (B,)
         return dict.fromkeys(self.deprioritized_keys, dropped)
 
     def _sample(self, observations: dict[str, Tensor], noise: Tensor | None) -> Tensor:
@@ -304,8 +486,12 @@ class FDPPolicy(PreTrainedPolicy):
 
     # --- inputs -----------------------------------------------------------------------------
 
-    def _observations(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The inputs this policy uses, checked and shaped (B, T, *feature shape); images cropped."""
+    def _observations(
+        self, batch: dict[str, Tensor], crop_generator: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
+        """The inputs this policy uses, checked and shaped (B, T, *feature shape); images cropped
+        (in training, one random window per camera for the whole batch, its offsets drawn from
+        ``crop_generator`` if given)."""
         observations = {}
         for key in self.input_keys:
             if key not in batch:
@@ -327,6 +513,8 @@ class FDPPolicy(PreTrainedPolicy):
         _check_finite(observations)
         if self.config.crop_shape is not None:
             crop = self._train_crop if self.training else self._eval_crop
+            if self.training and crop_generator is not None:  # one window per camera, drawn in key order
+                crop = _KeyedCrop(self.config.crop_shape, crop_generator)
             for key in self.config.image_features:
                 if key in observations:
                     x = observations[key]
@@ -357,6 +545,20 @@ class FDPPolicy(PreTrainedPolicy):
             yield
         finally:
             self._set_ema_weights(was_active)
+
+
+class _KeyedCrop:
+    """``RandomCrop(shape)`` with its offsets from ``generator``: like torchvision's crop of a batch
+    tensor, one window per call (per camera) for all of its images."""
+
+    def __init__(self, shape, generator: torch.Generator):
+        self.shape, self.generator = tuple(shape), generator
+
+    def __call__(self, images: Tensor) -> Tensor:  # (N, C, H, W) -> (N, C, h, w)
+        (height, width), (h, w) = images.shape[-2:], self.shape
+        top = int(torch.randint(0, height - h + 1, (1,), generator=self.generator))
+        left = int(torch.randint(0, width - w + 1, (1,), generator=self.generator))
+        return images[..., top : top + h, left : left + w]
 
 
 def _check_finite(tensors: dict[str, Tensor]) -> None:
