@@ -30,4 +30,19 @@ if [ ! -f "$stamp" ]; then
     rm -f .venv/.installed-*
     touch "$stamp"
 fi
+# Video decoding. LeRobot decodes dataset videos with torchcodec when it imports, else with PyAV
+# (FFmpeg bundled in its wheel: works everywhere). torchcodec needs FFmpeg's shared libraries (4-8)
+# from the system, which pip cannot provide; where they are missing its import fails and LeRobot
+# logs the whole loading traceback each time it picks a backend. Then uninstall it, so LeRobot
+# picks PyAV (`--dataset.video_backend=pyav`) with a one-line notice. Checked after each install;
+# after installing FFmpeg, `pip install torchcodec` brings it back.
+codec_stamp=.venv/.video-backend-checked
+if [ ! -f "$codec_stamp" ] || [ "$codec_stamp" -ot "$stamp" ]; then
+    if .venv/bin/python -c 'import importlib.util, sys; sys.exit(importlib.util.find_spec("torchcodec") is None)' \
+        && ! .venv/bin/python -c 'import torchcodec' >/dev/null 2>&1; then
+        echo "torchcodec cannot load FFmpeg's shared libraries here: uninstalling it; LeRobot decodes video with PyAV" >&2
+        .venv/bin/python -m pip uninstall -q -y torchcodec >&2
+    fi
+    touch "$codec_stamp"
+fi
 echo "$PWD/.venv/bin/python"

@@ -27,6 +27,9 @@ class ObservationTokenizer(nn.Module):
 
     Images use a patch embedding whose patch is the whole image (a strided conv = one linear map
     of the flattened image); vectors a linear layer. A learned embedding marks each (step, key).
+    The image is the camera as the policy reads it (``feature.shape``, or ``image_shape`` after a
+    crop): the preprocessor resizes each camera to at most ``FDPConfig.resize_shape`` (96x96 by
+    default), so a 480x640 camera costs no more weights (3 x 96 x 96 x ``dim``) than a 96x96 one.
     """
 
     def __init__(self, features: dict[str, PolicyFeature], n_obs_steps: int, dim: int, image_shape=None):

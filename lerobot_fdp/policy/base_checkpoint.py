@@ -52,6 +52,8 @@ BASE_DEFINED_FIELDS = (
     "final_layer_init",
     "lowdim_hidden_dim",
     "lowdim_embed_dim",
+    "resize_shape",
+    "crop_ratio",
     "crop_shape",
     "num_train_timesteps",
     "beta_schedule",

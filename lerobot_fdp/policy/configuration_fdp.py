@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import copy
+import logging
+import numbers
 from dataclasses import dataclass
 
 import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 from lerobot_fdp.policy import base_checkpoint
 from lerobot_fdp.policy.priority import ModalityPriority, parse_priority, split_priority
+
+logger = logging.getLogger(__name__)
 
 PHASES = ("base", "residual", "cfg")
 COMPOSITIONS = ("blockwise", "output", "poco")
@@ -33,6 +38,8 @@ BASE_DEFAULTS = {
     "final_layer_init": "gaussian",
     "lowdim_hidden_dim": 256,
     "lowdim_embed_dim": 64,
+    "resize_shape": (96, 96),
+    "crop_ratio": 1.0,
     "num_train_timesteps": 100,
     "beta_schedule": "squaredcos_cap_v2",
     "beta_start": 0.0001,
@@ -46,6 +53,10 @@ BASE_DEFAULTS = {
         "ACTION": NormalizationMode.MIN_MAX,
     },
 }
+# Base-defined fields added after lerobot-fdp 0.1.0. A saved residual-phase config that predates them
+# (it has no base_path to take them from) gets these, which leave a camera of at most 96x96 as 0.1.0
+# read it: unresized and uncropped.
+ADDED_AFTER_V0_1 = ("resize_shape", "crop_ratio")
 
 
 @PreTrainedConfig.register_subclass("fdp")
@@ -109,8 +120,22 @@ class FDPConfig(PreTrainedConfig):
             paper's choice) or ``zero`` (DiT's).
         lowdim_hidden_dim: *Base-defined* [256]. Hidden width of each vector modality's MLP encoder.
         lowdim_embed_dim: *Base-defined* [64]. Output width of each vector modality's MLP encoder.
+        resize_shape: *Base-defined* [(96, 96), the paper's image size]. (H, W) bound on every
+            camera: a camera taller than H is resized to height H, one wider than W to width W
+            (bilinear, antialiased), each side independently; a camera within the bound is left as
+            it is (never upsampled). So a 480x640 camera is read at 96x96 and a 96x96 or 64x64 one
+            unchanged. The preprocessor resizes (its first step after the device move), so training,
+            ``lerobot-eval`` and ``lerobot-rollout`` feed the networks the same tensors, and the
+            policy's ``input_features`` record each camera at its resized shape. The bound also sets
+            the block-wise residual's size: its patch is the whole resized image (3 x H x W x
+            ``dim_model`` weights a camera). To keep a camera's native resolution, give its size
+            (``--policy.resize_shape=[480,640]``).
+        crop_ratio: *Base-defined* [1.0: no crop]. In (0, 1]: crop every camera to ``int(h *
+            crop_ratio) x int(w * crop_ratio)`` of its resized ``(h, w)`` (LeRobot diffusion's
+            convention), i.e. sets ``crop_shape``; the cameras must then share one resized shape.
         crop_shape: *Base-defined* [None: no crop]. (H, W) random crop in training, centre crop in
-            evaluation, for every camera. In the residual phase None means the base's.
+            evaluation, for every camera, of the resized image (it must fit within every camera's
+            resized shape). In the residual phase None means the base's.
         num_train_timesteps: *Base-defined* [100]. DDPM training steps.
         num_inference_steps: DDIM sampling steps.
         beta_schedule: *Base-defined* [squaredcos_cap_v2]. diffusers' beta schedule name.
@@ -166,7 +191,10 @@ class FDPConfig(PreTrainedConfig):
     dropout: float | None = None
     final_layer_init: str | None = None
 
-    # Observation encoders: one untrained ResNet-18 per camera, one MLP per vector feature.
+    # Observation encoders: one untrained ResNet-18 per camera, one MLP per vector feature. Cameras
+    # are resized (to at most resize_shape), then cropped (crop_ratio or crop_shape).
+    resize_shape: tuple[int, int] | None = None
+    crop_ratio: float | None = None
     crop_shape: tuple[int, int] | None = None
     lowdim_hidden_dim: int | None = None
     lowdim_embed_dim: int | None = None
@@ -199,7 +227,18 @@ class FDPConfig(PreTrainedConfig):
     compile_model: bool = False
 
     def __post_init__(self):
-        """Validates; reads no file. The residual phase's base-defined fields are filled later."""
+        """Validates; reads no file. The residual phase's base-defined fields are filled later.
+
+        A ``ValueError`` is logged as well as raised: draccus, which parses the CLIs' flags, reports
+        any ``ValueError`` of a config's constructor as "Couldn't instantiate class FDPConfig using
+        the given arguments" and drops its message."""
+        try:
+            self._validate()
+        except ValueError as error:
+            logger.error("%s", error)
+            raise
+
+    def _validate(self) -> None:
         super().__post_init__()
         self._base_adopted = False
         _check_choice("phase", self.phase, PHASES)
@@ -212,9 +251,14 @@ class FDPConfig(PreTrainedConfig):
         split_priority(self.priority)  # syntax only: the keys are checked against the features later
         if not 0.0 <= self.cfg_drop_prob < 1.0:
             raise ValueError(f"--policy.cfg_drop_prob={self.cfg_drop_prob} must be in [0, 1).")
+        self._check_image_options()
         if self.phase == "residual":
             if self.base_path is None and self.base_source is None:
                 raise ValueError("phase=residual needs --policy.base_path=<base checkpoint dir, run dir or hub id>.")
+            if self.base_path is None:  # a saved residual checkpoint: it may predate later base fields
+                for name in ADDED_AFTER_V0_1:
+                    if getattr(self, name) is None:
+                        setattr(self, name, copy.deepcopy(BASE_DEFAULTS[name]))
             if self.base_path is None and self.needs_base_architecture:
                 raise ValueError(
                     "This residual-phase config has no base_path, so its base-defined fields must be set: "
@@ -228,6 +272,27 @@ class FDPConfig(PreTrainedConfig):
                     setattr(self, name, copy.deepcopy(default))
         if not self.needs_base_architecture:
             self.check_architecture()
+
+    def _check_image_options(self) -> None:
+        """``resize_shape`` and ``crop_shape``: two positive integers (H, W); ``crop_ratio`` in (0, 1]."""
+        for name in ("resize_shape", "crop_shape"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if (
+                isinstance(value, (str, bytes))
+                or not hasattr(value, "__len__")
+                or len(value) != 2
+                or not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v > 0 for v in value)
+            ):
+                shown = list(value) if isinstance(value, (tuple, list)) else value
+                raise ValueError(
+                    f"--policy.{name}={shown} must be two positive integers (height, width), "
+                    f"e.g. --policy.{name}=[96,96]."
+                )
+            setattr(self, name, tuple(int(v) for v in value))
+        if self.crop_ratio is not None and not 0.0 < self.crop_ratio <= 1.0:
+            raise ValueError(f"--policy.crop_ratio={self.crop_ratio} must be in (0, 1] (1.0: no crop).")
 
     def _check_precision(self) -> None:
         """``dtype`` against the device; ``use_amp`` (LeRobot's switch) selects the autocast default."""
@@ -268,6 +333,41 @@ class FDPConfig(PreTrainedConfig):
             )
         if self.dim_model % self.n_heads:
             raise ValueError(f"--policy.dim_model={self.dim_model} must be divisible by n_heads={self.n_heads}.")
+
+    def resolve_image_shapes(self) -> None:
+        """The cameras as the networks read them: each camera feature of ``input_features`` takes
+        its resized shape (``resized_shape``; the preprocessor resizes the frames to it), and
+        ``crop_ratio < 1`` sets ``crop_shape``. Takes the base's architecture first in the residual
+        phase. Idempotent: run when the policy and when its processors are built."""
+        self.adopt_base_architecture()
+        if not self.input_features:
+            return
+        features, cameras = {}, {}
+        for key, feature in self.input_features.items():
+            if feature.type is FeatureType.VISUAL:
+                if len(feature.shape) != 3:
+                    raise ValueError(f"Camera '{key}' has shape {tuple(feature.shape)}; expected (channels, H, W).")
+                channels, height, width = feature.shape
+                cameras[key] = resized_shape((height, width), self.resize_shape)
+                feature = PolicyFeature(FeatureType.VISUAL, (channels, *cameras[key]))
+            features[key] = feature
+        self.input_features = features
+        if self.crop_ratio is None or self.crop_ratio >= 1.0 or not cameras:
+            return
+        if len(set(cameras.values())) > 1:
+            raise ValueError(
+                f"--policy.crop_ratio={self.crop_ratio} crops every camera alike, but after resize_shape="
+                f"{list(self.resize_shape)} they differ: {cameras}; set --policy.crop_shape instead."
+            )
+        height, width = next(iter(cameras.values()))
+        derived = (max(1, int(height * self.crop_ratio)), max(1, int(width * self.crop_ratio)))
+        if self.crop_shape is None:
+            self.crop_shape = derived
+        elif tuple(self.crop_shape) != derived:
+            raise ValueError(
+                f"--policy.crop_shape={list(self.crop_shape)} disagrees with --policy.crop_ratio={self.crop_ratio} "
+                f"of the resized {height}x{width} cameras ({list(derived)}); set one of them."
+            )
 
     @property
     def resolved_priority(self) -> ModalityPriority:
@@ -325,7 +425,7 @@ class FDPConfig(PreTrainedConfig):
         architecture); raises before any training step."""
         if self.action_feature is None:
             raise ValueError("FDP needs an 'action' output feature.")
-        self.adopt_base_architecture()
+        self.resolve_image_shapes()  # takes the base's architecture first
         priority = self.resolved_priority
         if self.phase != "base" and len(priority.groups) < 2:
             raise ValueError(
@@ -335,7 +435,17 @@ class FDPConfig(PreTrainedConfig):
             shape = tuple(self.input_features[key].shape)
             if key in self.image_features and self.crop_shape is not None:
                 if any(c > s for c, s in zip(self.crop_shape, shape[1:], strict=True)):
-                    raise ValueError(f"crop_shape={self.crop_shape} is larger than '{key}' of shape {shape}.")
+                    raise ValueError(
+                        f"--policy.crop_shape={list(self.crop_shape)} is larger than '{key}' of shape {shape} "
+                        f"(after --policy.resize_shape={list(self.resize_shape)})."
+                    )
+
+
+def resized_shape(shape: tuple[int, int], bound: tuple[int, int] | None) -> tuple[int, int]:
+    """A camera's (H, W) after ``resize_shape``: each side capped at the bound's (no upsampling)."""
+    if bound is None:
+        return tuple(shape)
+    return min(shape[0], bound[0]), min(shape[1], bound[1])
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
