@@ -2,6 +2,7 @@
 
 import logging
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -48,7 +49,8 @@ def test_registered_with_lerobot():
     assert isinstance(make_robot_from_config(cfg), FR3)
 
 
-def test_real_backend_missing_library_names_extra():
+def test_real_backend_missing_library_names_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "franky", None)  # franky not installed
     with pytest.raises(ImportError, match=r"lerobot_policy_fdp\[fr3\]"):
         FR3(FR3Config(backend="real", id="real"))
 

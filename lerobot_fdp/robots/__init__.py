@@ -4,6 +4,6 @@ Importing registers ``--robot.type=fr3``; neither the Franka client library nor 
 """
 
 from lerobot_fdp.robots.fr3 import FR3, FR3Config
-from lerobot_fdp.robots.safety import JointDeltaGuard, SafetyGuardedRobot, SafetyStopError
+from lerobot_fdp.robots.safety import JointDeltaGuard, RobotFaultError, SafetyGuardedRobot, SafetyStopError
 
-__all__ = ["FR3", "FR3Config", "JointDeltaGuard", "SafetyGuardedRobot", "SafetyStopError"]
+__all__ = ["FR3", "FR3Config", "JointDeltaGuard", "RobotFaultError", "SafetyGuardedRobot", "SafetyStopError"]

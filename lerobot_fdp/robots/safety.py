@@ -34,6 +34,12 @@ class SafetyStopError(RuntimeError):
         self.delta = delta
 
 
+class RobotFaultError(RuntimeError):
+    """Raised when the robot itself fails mid-episode: the connection to it is lost, or it aborts a motion
+    (a reflex: communication constraints, a limit it enforces). The episode is marked failed and no further
+    command is sent until the episode is reset."""
+
+
 class JointDeltaGuard:
     """Latching joint-command check.
 
@@ -99,6 +105,15 @@ class JointDeltaGuard:
         self.n_accepted += 1
         logger.debug("safety guard: command accepted (||delta||=%.4f rad)", norm)
         return target
+
+    def fail(self, reason: str) -> None:
+        """Latch a failure found outside the check (e.g. a robot fault): like a trip, without stopping or
+        raising; every later command is refused until ``reset()``."""
+        if not self.tripped:
+            self.tripped = True
+            self.episode_failed = True
+            self.failure_reason = reason
+            self.failure_delta = None
 
     def _trip(self, reason: str, delta: np.ndarray | None) -> None:
         self.tripped = True

@@ -22,6 +22,12 @@ class FR3Config(RobotConfig):
 
     backend: str = "real"
     robot_ip: str = "172.16.0.2"
+    # Real backend, DEVELOPMENT ONLY: connect although the kernel has no realtime capabilities (franky
+    # RealtimeConfig.Ignore), e.g. to the franka-sim protocol simulator on 127.0.0.1. Never on the real arm:
+    # libfranka's 1 kHz loop then misses deadlines and the robot aborts motions (communication_constraints).
+    ignore_realtime: bool = False
+    # Real backend: on disconnect, wait at most this long for the last accepted target to be reached.
+    finish_motion_timeout_s: float = 2.0
     control_hz: float = 10.0
     # Safety stop: ||j_target - j_current||_2 <= safety_threshold [rad]; can't be disabled on "real".
     safety_threshold: float = 0.1

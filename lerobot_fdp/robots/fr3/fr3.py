@@ -14,7 +14,7 @@ import numpy as np
 from lerobot.robots.robot import Robot
 
 from lerobot_fdp.robots.fr3.config_fr3 import FR3Config
-from lerobot_fdp.robots.safety import JointDeltaGuard
+from lerobot_fdp.robots.safety import JointDeltaGuard, RobotFaultError
 
 logger = logging.getLogger(__name__)
 
@@ -31,6 +31,7 @@ class FR3(Robot):
         self.config = config
         self.backend = self._make_backend(config)
         self.guard = JointDeltaGuard(threshold=config.safety_threshold, on_stop=self.backend.stop)
+        self.n_sent = 0  # commands handed to the backend this episode (accepted by the guard and sent)
         self.cameras = {}
         if config.backend == "real" and config.cameras:
             from lerobot.cameras import make_cameras_from_configs
@@ -48,7 +49,7 @@ class FR3(Robot):
 
         import_franky()  # fail at construction, with the install hint, not mid-rollout
         return RealFR3Backend(config.robot_ip, config.relative_dynamics_factor, config.gripper_speed,
-                              config.gripper_min_change)
+                              config.gripper_min_change, ignore_realtime=config.ignore_realtime)
 
     @property
     def _camera_shapes(self) -> dict[str, tuple[int, int, int]]:
@@ -76,6 +77,7 @@ class FR3(Robot):
         for cam in self.cameras.values():
             cam.connect()
         self.guard.reset()
+        self.n_sent = 0
         logger.info("%s connected (backend=%s)", self, self.config.backend)
 
     @property
@@ -89,15 +91,34 @@ class FR3(Robot):
         pass
 
     def read_joint_positions(self) -> np.ndarray:
-        """Current arm joints, (7,) rad."""
-        return self.backend.read_joints()
+        """Current arm joints, (7,) rad. Raises RobotFaultError (episode failed) on a robot fault."""
+        try:
+            return self.backend.read_joints()
+        except RobotFaultError as e:
+            self._robot_fault(e)
+            raise
+
+    def _robot_fault(self, error: RobotFaultError) -> RobotFaultError:
+        """A fault of the robot itself (connection lost, reflex): episode failed, nothing more is sent."""
+        if not self.guard.tripped:
+            logger.error("ROBOT FAULT: %s; episode marked failed, no further command is sent until "
+                         "reset_episode()", error)
+            self.guard.fail(f"robot fault: {error}")
+            self.backend.stop()
+        return error
 
     def get_observation(self) -> dict[str, Any]:
+        """Joints, gripper width, camera images. Raises RobotFaultError (episode failed) on a robot fault."""
         if not self.is_connected:
             raise ConnectionError(f"{self} is not connected")
-        q = self.backend.read_joints()
+        try:
+            q = self.backend.read_joints()
+            gripper_width = self.backend.read_gripper()
+        except RobotFaultError as e:
+            self._robot_fault(e)
+            raise
         obs: dict[str, Any] = {k: float(v) for k, v in zip(JOINT_KEYS, q, strict=True)}
-        obs[GRIPPER_KEY] = self.backend.read_gripper()
+        obs[GRIPPER_KEY] = gripper_width
         obs.update(self.backend.read_images())
         for name, cam in self.cameras.items():
             obs[name] = cam.read_latest()
@@ -106,15 +127,26 @@ class FR3(Robot):
     def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
         """Guard-check the 7 joint targets against the measured joints, then command them.
 
-        Raises SafetyStopError (nothing sent, robot stopped, episode failed) on a violation.
+        Raises SafetyStopError (nothing sent, robot stopped, episode failed) on a violation, RobotFaultError
+        (episode failed, nothing more sent) when the robot itself fails: connection lost, a reflex.
         """
         if not self.is_connected:
             raise ConnectionError(f"{self} is not connected")
         target = np.array([float(action.get(k, np.nan)) for k in JOINT_KEYS])
-        target = self.guard.check(target, self.backend.read_joints())
+        try:
+            current = self.backend.read_joints()
+        except RobotFaultError as e:
+            self._robot_fault(e)
+            raise
+        target = self.guard.check(target, current)
         gripper = action.get(GRIPPER_KEY)
         gripper = None if gripper is None or not np.isfinite(float(gripper)) else float(gripper)
-        self.backend.command(target, gripper)
+        try:
+            self.backend.command(target, gripper)
+        except RobotFaultError as e:
+            self._robot_fault(e)
+            raise
+        self.n_sent += 1
         sent = {k: float(v) for k, v in zip(JOINT_KEYS, target, strict=True)}
         if gripper is not None:
             sent[GRIPPER_KEY] = gripper
@@ -128,11 +160,18 @@ class FR3(Robot):
         """Home the arm (default ``config.home_joints``) and re-arm the safety guard."""
         self.backend.reset(np.asarray(self.config.home_joints if joints is None else joints, dtype=float))
         self.guard.reset()
+        self.n_sent = 0
 
     def disconnect(self) -> None:
+        if self.config.backend == "real" and self.backend.connected and not self.guard.tripped:
+            try:  # let the last accepted target finish (<= safety_threshold away) instead of cutting it short
+                self.backend.finish_motion(self.config.finish_motion_timeout_s)
+            except RobotFaultError as e:
+                self._robot_fault(e)
         logger.info("%s safety guard summary: %d commands accepted, episode_failed=%s%s", self,
                     self.guard.n_accepted, self.guard.episode_failed,
                     f" ({self.guard.failure_reason})" if self.guard.failure_reason else "")
+        logger.info("%s commands sent to the %s backend: %d", self, self.config.backend, self.n_sent)
         for cam in self.cameras.values():
             if cam.is_connected:
                 cam.disconnect()
