@@ -84,8 +84,10 @@ def make_fdp_pre_post_processors(
     config.resolve_image_shapes()  # adopts the base's architecture first
     steps = make_default_policy_processor_steps(config, pinned_base_stats(config, dataset_stats))
     input_steps = [steps.rename_observations, steps.add_batch_dim, steps.to_device]
-    used = set(config.used_keys)  # a base's unread cameras pass as they are (the networks ignore them)
-    image_shapes = {key: list(feature.shape[1:]) for key, feature in config.image_features.items() if key in used}
+    image_shapes = {}
+    if config.image_features:  # (no features yet: processors built before the policy, nothing to resize)
+        used = set(config.used_keys)  # a base's unread cameras pass as they are (the networks ignore them)
+        image_shapes = {key: list(f.shape[1:]) for key, f in config.image_features.items() if key in used}
     if image_shapes:
         input_steps.append(FDPImageResizeProcessorStep(image_shapes=image_shapes))
     input_steps.append(steps.normalize)
