@@ -11,6 +11,7 @@ import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_fdp.policy import base_checkpoint
 from lerobot_fdp.policy.priority import ModalityPriority, parse_priority, split_priority
@@ -162,6 +163,11 @@ class FDPConfig(PreTrainedConfig):
         compile_model: Compile the denoising step of ``predict_action_chunk`` with ``torch.compile``
             (CUDA graphs on a GPU); the first chunk then pays the compile time. Set by
             ``lerobot-rollout --use_torch_compile``.
+        rtc_config: LeRobot's real-time chunking settings (``execution_horizon``,
+            ``prefix_attention_schedule``), set by ``lerobot-rollout --inference.type=rtc`` from its
+            ``--inference.rtc.*`` flags; None (the default) guides with ``RTCConfig()``'s values
+            whenever ``predict_action_chunk`` is given a previous chunk. ``max_guidance_weight`` is
+            not used: the inpainting of ``chunk_inpainting`` has no guidance weight.
     """
 
     # Horizons.
@@ -225,6 +231,9 @@ class FDPConfig(PreTrainedConfig):
     # Precision and speed.
     dtype: str = "float32"
     compile_model: bool = False
+
+    # Real-time chunking (lerobot-rollout --inference.type=rtc).
+    rtc_config: RTCConfig | None = None
 
     def __post_init__(self):
         """Validates; reads no file. The residual phase's base-defined fields are filled later.

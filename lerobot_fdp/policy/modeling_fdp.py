@@ -33,6 +33,7 @@ from torch import Tensor
 from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
 from lerobot_fdp.nn.conditional_dit import ConditionalDiT
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
+from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix, chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.policy.validation import (
@@ -199,25 +200,54 @@ class FDPPolicy(PreTrainedPolicy):
         )
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """The ``n_action_steps`` actions to execute: (B, n_action_steps, A).
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+    ) -> Tensor:
+        """The ``n_action_steps`` actions to execute from the observations in ``batch``:
+        (B, n_action_steps, A), in the normalised action space.
 
-        Uses the queued observation history after ``select_action``, else ``batch`` directly.
+        ``batch`` holds each input as (B, n_obs_steps, ...) or as a single frame (B, ...), which
+        stands for the whole observation window (what LeRobot's RTC and async paths pass).
+        ``inference_delay`` and ``prev_chunk_left_over`` (L, A) or (B, L, A): real-time chunking
+        (``lerobot-rollout --inference.type=rtc``); the chunk inpaints the left-over of the previous
+        one, its first ``inference_delay`` actions equal to it (``chunk_inpainting``).
         """
-        if any(len(self._queues[key]) for key in self.input_keys):
-            batch = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys}
         observations = self._observations(batch)
-        actions = self._sample(observations, noise)
+        prefix = chunk_prefix(
+            prev_chunk_left_over,
+            inference_delay,
+            self.config.rtc_config,
+            batch=next(iter(observations.values())).shape[0],
+            horizon=self.config.horizon,
+            action_dim=self.config.action_feature.shape[0],
+            start=self.config.n_obs_steps - 1,
+            chunk_length=self.config.n_action_steps,
+        )
+        return self._chunk(observations, noise, prefix)
+
+    def supports_rtc(self) -> bool:
+        """``lerobot-rollout --inference.type=rtc`` is supported (``predict_action_chunk``)."""
+        return True
+
+    def _chunk(self, observations: dict[str, Tensor], noise: Tensor | None, prefix: ChunkPrefix | None = None):
+        """The executed slice of a sampled chunk: (B, n_action_steps, A)."""
+        actions = self._sample(observations, noise, prefix)
         start = self.config.n_obs_steps - 1
         return actions[:, start : start + self.config.n_action_steps]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls."""
+        """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls from the
+        last ``n_obs_steps`` observations."""
         batch = {key: value for key, value in batch.items() if key != ACTION}
         self._queues = populate_queues(self._queues, batch)
         if not self._queues[ACTION]:
-            self._queues[ACTION].extend(self.predict_action_chunk(batch, noise=noise).transpose(0, 1))
+            history = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys}
+            self._queues[ACTION].extend(self._chunk(self._observations(history), noise).transpose(0, 1))
         return self._queues[ACTION].popleft()
 
     @torch.no_grad()
@@ -425,8 +455,11 @@ class FDPPolicy(PreTrainedPolicy):
         dropped = uniforms < self.config.cfg_drop_prob  # (B,)
         return dict.fromkeys(self.deprioritized_keys, dropped)
 
-    def _sample(self, observations: dict[str, Tensor], noise: Tensor | None) -> Tensor:
-        """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A).
+    def _sample(
+        self, observations: dict[str, Tensor], noise: Tensor | None, prefix: ChunkPrefix | None = None
+    ) -> Tensor:
+        """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A); with a
+        ``prefix``, each step's prediction is pulled towards it (``ChunkPrefix.guide``).
 
         Everything fixed within a chunk is computed once: the observation encodings and the AdaLN
         modulations of the networks whose conditioning does not depend on the noisy actions, for
@@ -442,8 +475,10 @@ class FDPPolicy(PreTrainedPolicy):
         for t, modulations in zip(self.sampler.timesteps, step_modulations, strict=True):
             timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
             with self._autocast():
-                eps = denoise(x, timesteps, context, modulations)  # (B, H, A)
-            x = self.sampler.step(eps.float(), t, x).prev_sample  # (B, H, A), float32
+                eps = denoise(x, timesteps, context, modulations).float()  # (B, H, A)
+            if prefix is not None:
+                eps = prefix.guide(eps, x, self.sampler.alphas_cumprod[int(t)].to(x.device))
+            x = self.sampler.step(eps, t, x).prev_sample  # (B, H, A), float32
         return x
 
     def _step_modulations(self, context) -> list[dict[str, list[Tensor] | None]]:
