@@ -10,7 +10,10 @@
    --steps`` steps on each (``--log_freq=1``); a step is the logged ``data_s + updt_s`` (the wait for
    the batch, lerobot-train's uint8-to-float conversion and the preprocessor, with the resize, then
    forward, backward, optimizer and EMA), median over the measured steps. Prints the 480x640 / 96x96
-   ratio per model (target: at most 1.5x).
+   ratio per model (target: at most 1.5x). LeRobot decodes every video key of a dataset, also those a
+   policy never reads, so the prop-only base is also timed on the 480x640 data's camera-free view
+   (``lerobot-edit-dataset --operation.type=remove_feature``, the README's recipe for a base that reads
+   no camera), against the base on the 96x96 video data.
 
 Run from the repository root (``OMP_NUM_THREADS=1`` unless set: the loader workers take the other
 cores):
@@ -197,6 +200,20 @@ def step_seconds(log: str, warmup: int) -> tuple[float, float]:
     return statistics.median(m[0] for m in measured), statistics.median(m[1] for m in measured)
 
 
+def camera_free_view(root: Path, out: Path) -> Path:
+    """``root`` without its cameras, written by LeRobot's own ``lerobot-edit-dataset remove_feature``:
+    what a prop-only base trains on, since LeRobot decodes every video key of a dataset it reads."""
+    if not (out / "meta" / "info.json").exists():
+        cameras = ",".join(f"observation.images.{c}" for c in CAMERAS)
+        command = [str(BIN / "lerobot-edit-dataset"), "--repo_id=local/arm", f"--root={root}",
+                   "--new_repo_id=local/arm-state", f"--new_root={out}", "--operation.type=remove_feature",
+                   f"--operation.feature_names=[{cameras}]"]
+        result = subprocess.run(command, capture_output=True, text=True, env=ENV)
+        if result.returncode:
+            raise RuntimeError(f"lerobot-edit-dataset failed ({' '.join(command)}):\n{result.stderr[-3000:]}")
+    return out
+
+
 def measure(args, workdir: Path, roots: dict[str, Path]) -> str:
     total = args.warmup + args.steps
     results = {name: {} for name in args.models}
@@ -217,6 +234,12 @@ def measure(args, workdir: Path, roots: dict[str, Path]) -> str:
             results[name][size] = step_seconds(log, args.warmup)
             print(f"  {name}, {size}: step {results[name][size][0]:.3f} s (data {results[name][size][1]:.3f} s)",
                   flush=True)
+    base_name = "FDP base (prop>vision)"
+    if base_name in results:  # the same base on the 480x640 data's camera-free view (the README's recipe)
+        view = camera_free_view(roots["480x640"], workdir / "arm-480x640-state")
+        log = lerobot_train(view, workdir / "base-view-480x640", args, total, "--policy.priority=prop>vision")
+        results[f"{base_name}, on the camera-free view of the 480x640 data"] = {
+            "96x96": results[base_name]["96x96"], "480x640": step_seconds(log, args.warmup)}
     lines = [
         "| model | step s, 96x96 video | step s, 480x640 video | 480x640 / 96x96 | data s, 96x96 | data s, 480x640 |",
         "|---|---:|---:|---:|---:|---:|",

@@ -89,6 +89,9 @@ class Budget:
     test_seed: int = 1000  # lerobot-eval's default
     num_workers: int = 2  # data loading dominates small models' steps on CPU
     device: str = "cpu"  # --policy.device of every training and evaluation (e.g. "cuda")
+    # --policy.on_deprioritized_failure of every FDP evaluation: "ignore" measures FDP as the paper
+    # defines it (blank or occluded frames reach the residual); "base" measures the fallback to the base.
+    on_deprioritized_failure: str = "ignore"
 
     def fdp_flags(self) -> list[str]:
         return [
@@ -227,24 +230,26 @@ class Runner:
 
     def evaluate(
         self, task: Task, checkpoint: Path, out: Path, shift: str = "none", episodes: int | None = None,
-        seed: int | None = None,
+        seed: int | None = None, policy_flags: tuple[str, ...] = (),
     ) -> dict:
         """Evaluate ``checkpoint`` into ``out`` once (``episodes`` from env seed ``seed``; default: the
-        budget's test episodes and seeds) and return LeRobot's overall metrics plus ``successes``,
-        the per-episode outcomes in seed order."""
+        budget's test episodes and seeds; ``policy_flags`` added to lerobot-eval's) and return LeRobot's
+        overall metrics plus ``successes``, the per-episode outcomes in seed order."""
         with self._hold(out):
             return self._evaluate(task, checkpoint, out, shift, episodes or self.budget.eval_episodes,
-                                  self.budget.test_seed if seed is None else seed)
+                                  self.budget.test_seed if seed is None else seed, policy_flags)
 
-    def _evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int) -> dict:
+    def _evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int,
+                  policy_flags: tuple[str, ...] = ()) -> dict:
         info = out / "eval_info.json"
         if not info.exists():
-            self._run_eval(task, checkpoint, out, shift, episodes, seed)
+            self._run_eval(task, checkpoint, out, shift, episodes, seed, policy_flags)
         eval_info = json.loads(info.read_text())
         successes = [bool(s) for t in eval_info.get("per_task", []) for s in t["metrics"]["successes"]]
         return {**eval_info["overall"], "successes": successes}
 
-    def _run_eval(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int) -> None:
+    def _run_eval(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int,
+                  policy_flags: tuple[str, ...] = ()) -> None:
         command = [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
@@ -265,6 +270,10 @@ class Runner:
             command.append(f"--env.cameras={task.cameras}")
         if task.episode_length:
             command.append(f"--env.episode_length={task.episode_length}")
+        config = checkpoint / "config.json"
+        if config.exists() and json.loads(config.read_text()).get("type") == "fdp":
+            command.append(f"--policy.on_deprioritized_failure={self.budget.on_deprioritized_failure}")
+        command.extend(policy_flags)
         started = time.time()
         self._run(command, out.parent / f"{out.name}.eval.log", out)
         (out / "wall_time.json").write_text(json.dumps({"eval_s": time.time() - started}))

@@ -77,15 +77,20 @@ def test_demos_whose_folder_was_deleted_are_recorded_again_despite_their_done_ma
     assert runner.record(task, 10, seed=2) == data and calls == [data, data]  # recorded again
 
 
-def test_every_training_and_evaluation_runs_on_the_budget_device(tmp_path, monkeypatch):
-    commands = []
+def recording_run(commands: list):
+    """A ``Runner._run`` stand-in that records each command and writes an empty ``eval_info.json``."""
 
     def record(self, command, log, output):
         commands.append(command)
         output.mkdir(parents=True, exist_ok=True)
         (output / "eval_info.json").write_text('{"overall": {"pc_success": 0.0}}')
 
-    monkeypatch.setattr(Runner, "_run", record)
+    return record
+
+
+def test_every_training_and_evaluation_runs_on_the_budget_device(tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(Runner, "_run", recording_run(commands))
     runner = Runner(tmp_path, Budget(device="cuda"), verbose=False)
     task = Task("metaworld", "push-v3")
     checkpoint = runner.train_method(task, tmp_path / "data", tmp_path / "seed0", "fdp_blockwise", "prop>env-state")
@@ -383,3 +388,21 @@ def test_rows_published_before_placement_existed_count_as_the_default_placement(
     old = dict(task="push-v3", demos=10, seed=0, method="dp_dit", priority="", shift="none")
     assert evidence.row_key(old) == evidence.row_key({**old, "placement": "default"})
     assert evidence.row_key(old) != evidence.row_key({**old, "placement": "narrow"})
+
+
+def test_fdp_evaluations_pin_the_failure_mode_and_other_policies_get_no_fdp_flag(tmp_path, monkeypatch):
+    """Benchmarks evaluate the paper's FDP (``ignore``) unless the budget says otherwise; LeRobot's
+    diffusion would reject an FDP flag; ``policy_flags`` reach lerobot-eval."""
+    commands = []
+    monkeypatch.setattr(Runner, "_run", recording_run(commands))
+    task = Task("metaworld", "push-v3")
+    for policy_type in ("fdp", "diffusion"):
+        (tmp_path / policy_type).mkdir()
+        (tmp_path / policy_type / "config.json").write_text(json.dumps({"type": policy_type}))
+    Runner(tmp_path, Budget(), verbose=False).evaluate(task, tmp_path / "fdp", tmp_path / "e1")
+    Runner(tmp_path, Budget(on_deprioritized_failure="base"), verbose=False).evaluate(
+        task, tmp_path / "fdp", tmp_path / "e2", "blackout", policy_flags=("--policy.residual_scale=0",))
+    Runner(tmp_path, Budget(), verbose=False).evaluate(task, tmp_path / "diffusion", tmp_path / "e3")
+    assert "--policy.on_deprioritized_failure=ignore" in commands[0]
+    assert commands[1][-2:] == ["--policy.on_deprioritized_failure=base", "--policy.residual_scale=0"]
+    assert not any("on_deprioritized_failure" in flag for flag in commands[2])

@@ -205,9 +205,9 @@ def recorded(arm):
     return data
 
 
-def train(data, env, out, *flags):
+def train(data, env, out, *flags, priority="prop>vision"):
     return run([BIN / "lerobot-train", "--dataset.repo_id=local/arm", f"--dataset.root={data}",
-                "--dataset.video_backend=pyav", "--policy.type=fdp", "--policy.priority=prop>vision", *TINY,
+                "--dataset.video_backend=pyav", "--policy.type=fdp", f"--policy.priority={priority}", *TINY,
                 "--steps=4", "--batch_size=4", "--save_freq=4", "--log_freq=2", "--num_workers=1",
                 "--wandb.enable=false", f"--output_dir={out}", *flags], env)
 
@@ -294,3 +294,32 @@ def check_training_and_inference_see_the_same_frames(data: Path, checkpoint: Pat
     for key in keys:
         assert trained[key].shape == (1, 2, 3, 96, 96)
         torch.testing.assert_close(inferred[key][:, -1], trained[key][:, -1], rtol=0, atol=1e-6)
+
+
+def test_a_base_trained_on_the_camera_free_view_serves_the_residual_on_the_full_data(arm, recorded):
+    """LeRobot decodes every video key of a dataset it reads, also those a prop-only base never
+    reads: the README's recipe trains the base on a view without the cameras, written by LeRobot's own
+    lerobot-edit-dataset, and the residual on the full dataset over that base."""
+    root, env, _ = arm
+    view = root / "state_only"
+    cameras = ",".join(f"observation.images.{camera}" for camera in CAMERAS)
+    rc, log = run([BIN / "lerobot-edit-dataset", "--repo_id=local/arm", f"--root={recorded}",
+                   "--new_repo_id=local/arm-state", f"--new_root={view}", "--operation.type=remove_feature",
+                   f"--operation.feature_names=[{cameras}]"], env)
+    assert rc == 0, log[-3000:]
+    info = json.loads((view / "meta" / "info.json").read_text())
+    assert not any(key.startswith("observation.images.") for key in info["features"])
+    assert not (view / "videos").exists() or not list((view / "videos").rglob("*.mp4"))
+
+    rc, log = train(view, env, root / "base_view", "--policy.phase=base", priority="prop")  # no camera to name
+    assert rc == 0, log[-3000:]
+    base = root / "base_view" / "checkpoints" / "last"
+    rc, log = train(recorded, env, root / "fdp_view", "--policy.phase=residual", f"--policy.base_path={base}")
+    assert rc == 0, log[-3000:]
+    checkpoint = root / "fdp_view" / "checkpoints" / "last" / "pretrained_model"
+    with (safe_open(str(base / "pretrained_model" / "model.safetensors"), framework="pt") as trained_base,
+          safe_open(str(checkpoint / "model.safetensors"), framework="pt") as residual):
+        names = list(trained_base.keys())
+        assert names and all(torch.equal(trained_base.get_tensor(n), residual.get_tensor(n)) for n in names)
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert set(config["input_features"]) == {"observation.state", *cameras.split(",")}

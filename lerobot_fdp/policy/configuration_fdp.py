@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import numbers
 from dataclasses import dataclass
 
@@ -24,6 +25,7 @@ ZERO_LAYERS = ("conv", "linear")
 FINAL_LAYER_INITS = ("gaussian", "zero")
 BASE_SELECTIONS = ("last", "validation")
 DTYPES = ("float32", "bfloat16", "float16")
+ON_DEPRIORITIZED_FAILURE = ("base", "error", "ignore")
 
 # The defaults of the fields the frozen base defines (the paper's DiT-S, noise schedule and
 # normalisation). A field left unset (None) takes this value in the base and cfg phases, and the base
@@ -163,6 +165,26 @@ class FDPConfig(PreTrainedConfig):
         compile_model: Compile the denoising step of ``predict_action_chunk`` with ``torch.compile``
             (CUDA graphs on a GPU); the first chunk then pays the compile time. Set by
             ``lerobot-rollout --use_torch_compile``.
+        on_deprioritized_failure: What the composed policy does when a *de-prioritised* input fails
+            at inference (missing, NaN/inf, an image constant over all its pixels, or an image
+            frozen for ``frozen_input_steps`` observations): ``base`` [default] acts on the base
+            alone for that chunk (the base is a complete policy on the prioritised inputs, the
+            one input it was trained without is the one that failed), logged once per episode with
+            the key and the reason and counted; ``error`` raises naming the key; ``ignore`` acts on
+            the input as it is, as a jointly conditioned policy must (the paper's FDP; what
+            benchmarks use). A failed *prioritised* input raises in every mode when it is missing
+            or NaN/inf (there is nothing to fall back to). Not read in the base phase.
+        residual_scale: Inference weight of the residual: 1.0 [default] the composition as trained,
+            0.0 the base alone, in between an interpolation (block-wise: the zero-layer outputs are
+            scaled; output/PoCo: the residual's noise; cfg: the guidance term, 0 giving the
+            prioritised-only condition).
+        frozen_input_steps: A de-prioritised camera whose frames stay bit-identical for this many
+            consecutive observations counts as failed (a frozen driver); None [default] disables the
+            check. For a real camera (sensor noise: no two frames are identical) 30 is 3 s at 10 Hz.
+            Off by default because simulators render identical frames whenever nothing in view moves,
+            and LeRobot's vector envs replay a finished episode's last frame until the whole batch
+            ends: on push-v3 that made 54% of the default-scene chunks of a 50-episode
+            ``lerobot-eval`` "frozen" (BENCHMARKS.md, the blackout table).
         rtc_config: LeRobot's real-time chunking settings (``execution_horizon``,
             ``prefix_attention_schedule``), set by ``lerobot-rollout --inference.type=rtc`` from its
             ``--inference.rtc.*`` flags; None (the default) guides with ``RTCConfig()``'s values
@@ -232,6 +254,11 @@ class FDPConfig(PreTrainedConfig):
     dtype: str = "float32"
     compile_model: bool = False
 
+    # Deployment: a failed de-prioritised input, the residual's weight.
+    on_deprioritized_failure: str = "base"
+    residual_scale: float = 1.0
+    frozen_input_steps: int | None = None
+
     # Real-time chunking (lerobot-rollout --inference.type=rtc).
     rtc_config: RTCConfig | None = None
 
@@ -254,6 +281,16 @@ class FDPConfig(PreTrainedConfig):
         _check_choice("composition", self.composition, COMPOSITIONS)
         _check_choice("zero_layer", self.zero_layer, ZERO_LAYERS)
         _check_choice("base_selection", self.base_selection, BASE_SELECTIONS)
+        _check_choice("on_deprioritized_failure", self.on_deprioritized_failure, ON_DEPRIORITIZED_FAILURE)
+        if not (isinstance(self.residual_scale, numbers.Real) and math.isfinite(self.residual_scale)
+                and self.residual_scale >= 0):
+            raise ValueError(f"--policy.residual_scale={self.residual_scale} must be a finite number >= 0.")
+        if self.frozen_input_steps is not None and (
+            not isinstance(self.frozen_input_steps, numbers.Integral) or self.frozen_input_steps < 2
+        ):
+            raise ValueError(
+                f"--policy.frozen_input_steps={self.frozen_input_steps} must be an integer >= 2, or null to disable."
+            )
         if self.final_layer_init is not None:
             _check_choice("final_layer_init", self.final_layer_init, FINAL_LAYER_INITS)
         self._check_precision()

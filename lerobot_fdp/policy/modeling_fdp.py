@@ -35,6 +35,7 @@ from lerobot_fdp.nn.conditional_dit import ConditionalDiT
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
 from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix, chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.input_health import InputMonitor
 from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.policy.validation import (
     ValidationLoss,
@@ -79,6 +80,12 @@ class FDPPolicy(PreTrainedPolicy):
         action_dim = config.action_feature.shape[0]
         self.input_keys = config.used_keys
         self.deprioritized_keys = priority.deprioritized  # parsed once, not per step
+        # Failed de-prioritised inputs at inference (on_deprioritized_failure); a base reads none.
+        self._monitor = InputMonitor(
+            self.deprioritized_keys if config.phase != "base" else (),
+            config.image_features,
+            config.frozen_input_steps,
+        )
         self.base = ConditionalDiT(
             {key: features[key] for key in config.base_keys},
             action_dim,
@@ -139,7 +146,9 @@ class FDPPolicy(PreTrainedPolicy):
         return self._trainable_parameters()
 
     def reset(self) -> None:
-        """Clear the observation and action queues; call on ``env.reset()``."""
+        """Clear the observation and action queues; call on ``env.reset()``. Logs the finished
+        episode's fallbacks to the base, if any."""
+        self._monitor.reset()
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.input_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
@@ -216,12 +225,13 @@ class FDPPolicy(PreTrainedPolicy):
         (``lerobot-rollout --inference.type=rtc``); the chunk inpaints the left-over of the previous
         one, its first ``inference_delay`` actions equal to it (``chunk_inpainting``).
         """
-        observations = self._observations(batch)
+        self._monitor.observe(_latest_frame(batch, self.config.input_features))
+        observations = self._observations(batch, inference=True)
         prefix = chunk_prefix(
             prev_chunk_left_over,
             inference_delay,
             self.config.rtc_config,
-            batch=next(iter(observations.values())).shape[0],
+            batch=_batch_size(observations),
             horizon=self.config.horizon,
             action_dim=self.config.action_feature.shape[0],
             start=self.config.n_obs_steps - 1,
@@ -233,9 +243,53 @@ class FDPPolicy(PreTrainedPolicy):
         """``lerobot-rollout --inference.type=rtc`` is supported (``predict_action_chunk``)."""
         return True
 
+    def _residual_weight(self, observations: dict[str, Tensor | None], record: bool = True) -> Tensor | None:
+        """The residual's weight per sample for one chunk, (B,): ``residual_scale``, and 0 where a
+        de-prioritised input failed and ``on_deprioritized_failure=base``; None for the plain
+        composition (scale 1, nothing failed) and for a base. Failed inputs are replaced by zeros
+        (in place, in ``observations``) so that the residual's encoders stay finite. ``record``:
+        count the chunk and log its failures (not for a diagnostic re-run of a chunk)."""
+        config = self.config
+        if config.phase == "base":
+            return None
+        batch = _batch_size(observations)
+        device = next(x for x in observations.values() if x is not None).device
+        failures = self._monitor.check(observations, batch, device)
+        if failures.reasons and config.on_deprioritized_failure == "error":
+            key, reason = next(iter(failures.reasons.items()))
+            raise ValueError(
+                f"De-prioritised input '{key}' failed ({reason}) with --policy.on_deprioritized_failure=error; "
+                "'base' acts on the FDP base alone instead."
+            )
+        fall_back = config.on_deprioritized_failure == "base"
+        if record:
+            self._monitor.record(failures, fell_back=fall_back)
+        if not (fall_back and failures.reasons) and config.residual_scale == 1.0:
+            return None
+        weight = torch.full((batch,), float(config.residual_scale), device=device)
+        if fall_back and failures.reasons:
+            weight = weight.masked_fill(failures.failed, 0.0)
+            for key in failures.reasons:
+                x = observations[key]
+                if x is None:
+                    shape = (batch, config.n_obs_steps, *self._input_shape(key))
+                    observations[key] = torch.zeros(shape, device=device)
+                else:
+                    mask = failures.failed.view(-1, *[1] * (x.ndim - 1))
+                    observations[key] = torch.where(mask, torch.zeros_like(x), x)
+        return weight
+
+    def _input_shape(self, key: str) -> tuple[int, ...]:
+        """The shape of one observation of ``key`` as the networks read it (images cropped)."""
+        shape = tuple(self.config.input_features[key].shape)
+        if key in self.config.image_features and self.config.crop_shape is not None:
+            shape = (shape[0], *self.config.crop_shape)
+        return shape
+
     def _chunk(self, observations: dict[str, Tensor], noise: Tensor | None, prefix: ChunkPrefix | None = None):
         """The executed slice of a sampled chunk: (B, n_action_steps, A)."""
-        actions = self._sample(observations, noise, prefix)
+        residual_weight = self._residual_weight(observations)
+        actions = self._sample(observations, noise, prefix, residual_weight)
         start = self.config.n_obs_steps - 1
         return actions[:, start : start + self.config.n_action_steps]
 
@@ -244,10 +298,14 @@ class FDPPolicy(PreTrainedPolicy):
         """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls from the
         last ``n_obs_steps`` observations."""
         batch = {key: value for key, value in batch.items() if key != ACTION}
+        self._monitor.observe(batch)
+        for key in self._monitor.keys:  # a de-prioritised input gone: its history is stale, not current
+            if key not in batch:
+                self._queues[key].clear()
         self._queues = populate_queues(self._queues, batch)
         if not self._queues[ACTION]:
-            history = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys}
-            self._queues[ACTION].extend(self._chunk(self._observations(history), noise).transpose(0, 1))
+            history = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys if self._queues[key]}
+            self._queues[ACTION].extend(self._chunk(self._observations(history, inference=True), noise).transpose(0, 1))
         return self._queues[ACTION].popleft()
 
     @torch.no_grad()
@@ -407,9 +465,18 @@ class FDPPolicy(PreTrainedPolicy):
         residual_context = None if self.residual is None else self.residual.encode(observations)
         return base_cond, residual_context
 
-    def _predicted_noise(self, x: Tensor, timesteps: Tensor, context, modulations: dict | None = None) -> Tensor:
+    def _predicted_noise(
+        self,
+        x: Tensor,
+        timesteps: Tensor,
+        context,
+        modulations: dict | None = None,
+        residual_weight: Tensor | None = None,
+    ) -> Tensor:
         """The sampling rule of each method. (B, H, A) -> (B, H, A). ``modulations``: this step's
-        precomputed AdaLN modulations (``_step_modulations``), else they are computed here."""
+        precomputed AdaLN modulations (``_step_modulations``), else they are computed here.
+        ``residual_weight`` (B,): the residual's (cfg: the guidance term's) weight per sample
+        (``_residual_weight``); None is weight 1."""
         config = self.config
         base_cond, other = context  # (B, D); residual context (B, S, D) or (B, D), cfg's (B, D)
         base_mod, residual_mod = (modulations["base"], modulations["residual"]) if modulations else (None, None)
@@ -423,14 +490,21 @@ class FDPPolicy(PreTrainedPolicy):
                 modulations=base_mod,
             )  # (2B, H, A)
             full, prioritized = both.chunk(2)  # 2 x (B, H, A)
+            if residual_weight is not None:  # (B, H, A)
+                return prioritized + residual_weight.view(-1, 1, 1) * (1 + config.cfg_weight) * (full - prioritized)
             return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized  # (B, H, A)
+        weight = None if residual_weight is None else residual_weight.view(-1, 1, 1).to(x.dtype)  # (B, 1, 1)
         if config.composition == "blockwise":
             block_residuals = self.residual(x, timesteps, other)  # n_layers x (B, H, D)
+            if weight is not None:
+                block_residuals = [weight * r for r in block_residuals]
             # (B, H, A)
             return self.base(x, timesteps, base_cond, block_residuals=block_residuals, modulations=base_mod)
-        weight = config.poco_weight if config.composition == "poco" else 1.0
+        scale = config.poco_weight if config.composition == "poco" else 1.0
+        if weight is not None:
+            scale = scale * weight
         eps_base = self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
-        return eps_base + weight * self.residual(x, timesteps, other, modulations=residual_mod)  # (B, H, A)
+        return eps_base + scale * self.residual(x, timesteps, other, modulations=residual_mod)  # (B, H, A)
 
     def _training_noise(
         self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor], uniforms: Tensor | None = None
@@ -456,10 +530,15 @@ class FDPPolicy(PreTrainedPolicy):
         return dict.fromkeys(self.deprioritized_keys, dropped)
 
     def _sample(
-        self, observations: dict[str, Tensor], noise: Tensor | None, prefix: ChunkPrefix | None = None
+        self,
+        observations: dict[str, Tensor],
+        noise: Tensor | None,
+        prefix: ChunkPrefix | None = None,
+        residual_weight: Tensor | None = None,
     ) -> Tensor:
         """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A); with a
-        ``prefix``, each step's prediction is pulled towards it (``ChunkPrefix.guide``).
+        ``prefix``, each step's prediction is pulled towards it (``ChunkPrefix.guide``);
+        ``residual_weight`` (B,) weighs the residual (``_residual_weight``).
 
         Everything fixed within a chunk is computed once: the observation encodings and the AdaLN
         modulations of the networks whose conditioning does not depend on the noisy actions, for
@@ -475,7 +554,7 @@ class FDPPolicy(PreTrainedPolicy):
         for t, modulations in zip(self.sampler.timesteps, step_modulations, strict=True):
             timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
             with self._autocast():
-                eps = denoise(x, timesteps, context, modulations).float()  # (B, H, A)
+                eps = denoise(x, timesteps, context, modulations, residual_weight).float()  # (B, H, A)
             if prefix is not None:
                 eps = prefix.guide(eps, x, self.sampler.alphas_cumprod[int(t)].to(x.device))
             x = self.sampler.step(eps, t, x).prev_sample  # (B, H, A), float32
@@ -522,13 +601,18 @@ class FDPPolicy(PreTrainedPolicy):
     # --- inputs -----------------------------------------------------------------------------
 
     def _observations(
-        self, batch: dict[str, Tensor], crop_generator: torch.Generator | None = None
-    ) -> dict[str, Tensor]:
+        self, batch: dict[str, Tensor], crop_generator: torch.Generator | None = None, inference: bool = False
+    ) -> dict[str, Tensor | None]:
         """The inputs this policy uses, checked and shaped (B, T, *feature shape); images cropped
         (in training, one random window per camera for the whole batch, its offsets drawn from
-        ``crop_generator`` if given)."""
+        ``crop_generator`` if given). At ``inference`` with ``on_deprioritized_failure=base``, a missing
+        de-prioritised input is None and its non-finite values are left to ``_residual_weight``."""
+        tolerated = self._monitor.keys if inference and self.config.on_deprioritized_failure == "base" else ()
         observations = {}
         for key in self.input_keys:
+            if key not in batch and key in tolerated:
+                observations[key] = None
+                continue
             if key not in batch:
                 raise KeyError(f"Observation '{key}' is missing; this FDP policy reads {list(self.input_keys)}.")
             x = batch[key]
@@ -545,13 +629,13 @@ class FDPPolicy(PreTrainedPolicy):
                     f"Observation '{key}' holds {x.shape[1]} steps; n_obs_steps={self.config.n_obs_steps}."
                 )
             observations[key] = x
-        _check_finite(observations)
+        _check_finite({key: x for key, x in observations.items() if key not in tolerated})
         if self.config.crop_shape is not None:
             crop = self._train_crop if self.training else self._eval_crop
             if self.training and crop_generator is not None:  # one window per camera, drawn in key order
                 crop = _KeyedCrop(self.config.crop_shape, crop_generator)
             for key in self.config.image_features:
-                if key in observations:
+                if observations.get(key) is not None:
                     x = observations[key]
                     observations[key] = crop(x.flatten(0, 1)).unflatten(0, x.shape[:2])
         return observations
@@ -594,6 +678,19 @@ class _KeyedCrop:
         top = int(torch.randint(0, height - h + 1, (1,), generator=self.generator))
         left = int(torch.randint(0, width - w + 1, (1,), generator=self.generator))
         return images[..., top : top + h, left : left + w]
+
+
+def _batch_size(observations: dict[str, Tensor | None]) -> int:
+    return next(x for x in observations.values() if x is not None).shape[0]
+
+
+def _latest_frame(batch: dict[str, Tensor], features) -> dict[str, Tensor]:
+    """The newest observation of each input in ``batch``: {key: (B, *feature shape)}."""
+    frame = {}
+    for key, x in batch.items():
+        if key in features and isinstance(x, Tensor):
+            frame[key] = x[:, -1] if x.ndim == len(features[key].shape) + 2 else x
+    return frame
 
 
 def _check_finite(tensors: dict[str, Tensor]) -> None:

@@ -12,7 +12,8 @@ FINGER_MAX = 0.04  # m per finger; gripper width = 2 * finger
 class SimFR3Backend:
     """Joint state/commands in FR3 coordinates (7,), gripper width in m, images (H, W, 3) uint8."""
 
-    def __init__(self, control_hz: float, home: np.ndarray, cameras: list[str], height: int, width: int):
+    def __init__(self, control_hz: float, home: np.ndarray, cameras: list[str], height: int, width: int,
+                 camera_failure_step: int | None = None):
         import mujoco
 
         self._mj = mujoco
@@ -23,6 +24,8 @@ class SimFR3Backend:
         self.camera_names = list(cameras)
         self.height, self.width = height, width
         self._renderer = None
+        self.camera_failure_step = camera_failure_step
+        self._image_reads = 0  # read_images calls since the last reset
         self.connected = False
         self.stopped = False
 
@@ -43,6 +46,7 @@ class SimFR3Backend:
         self.data.ctrl[:7], self.data.ctrl[7:9] = q, finger
         self._mj.mj_forward(self.model, self.data)
         self.stopped = False
+        self._image_reads = 0
 
     def read_joints(self) -> np.ndarray:
         return self.data.qpos[:7] - SIM_JOINT_OFFSET
@@ -66,6 +70,11 @@ class SimFR3Backend:
         self.stopped = True
 
     def read_images(self) -> dict[str, np.ndarray]:
+        """One frame per camera; raises RuntimeError once the rehearsed camera failure has begun."""
+        self._image_reads += 1
+        if self.camera_failure_step is not None and self._image_reads > self.camera_failure_step and self.camera_names:
+            raise RuntimeError(f"sim cameras {self.camera_names} deliver no frame (robot.sim_camera_failure_step="
+                               f"{self.camera_failure_step})")
         images = {}
         for name in self.camera_names:
             self._renderer.update_scene(self.data, camera=name)

@@ -45,10 +45,16 @@ class FR3Config(RobotConfig):
     sim_cameras: list[str] = field(default_factory=lambda: ["wrist", "static"])
     sim_image_height: int = 96
     sim_image_width: int = 128
+    # Sim backend, rehearsal of a camera failure: from this observation of each episode on, every sim
+    # camera delivers nothing (the robot then passes blank frames on, as it does for a real camera that
+    # stops: see FR3.get_observation). None: the cameras never fail.
+    sim_camera_failure_step: int | None = None
 
     def __post_init__(self):
         super().__post_init__()
         if self.backend not in ("real", "sim"):
             raise ValueError(f"robot.backend must be 'real' or 'sim', got {self.backend!r}")
+        if self.sim_camera_failure_step is not None and self.sim_camera_failure_step < 0:
+            raise ValueError(f"robot.sim_camera_failure_step must be >= 0, got {self.sim_camera_failure_step}")
         if len(self.home_joints) != 7:
             raise ValueError("home_joints needs 7 values")

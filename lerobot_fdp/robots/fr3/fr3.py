@@ -32,6 +32,7 @@ class FR3(Robot):
         self.backend = self._make_backend(config)
         self.guard = JointDeltaGuard(threshold=config.safety_threshold, on_stop=self.backend.stop)
         self.n_sent = 0  # commands handed to the backend this episode (accepted by the guard and sent)
+        self._failed_cameras: set[str] = set()  # cameras whose failure was logged this episode
         self.cameras = {}
         if config.backend == "real" and config.cameras:
             from lerobot.cameras import make_cameras_from_configs
@@ -44,7 +45,7 @@ class FR3(Robot):
             from lerobot_fdp.robots.fr3.backend_sim import SimFR3Backend
 
             return SimFR3Backend(config.control_hz, np.asarray(config.home_joints), config.sim_cameras,
-                                 config.sim_image_height, config.sim_image_width)
+                                 config.sim_image_height, config.sim_image_width, config.sim_camera_failure_step)
         from lerobot_fdp.robots.fr3.backend_real import RealFR3Backend, import_franky
 
         import_franky()  # fail at construction, with the install hint, not mid-rollout
@@ -78,6 +79,7 @@ class FR3(Robot):
             cam.connect()
         self.guard.reset()
         self.n_sent = 0
+        self._failed_cameras.clear()
         logger.info("%s connected (backend=%s)", self, self.config.backend)
 
     @property
@@ -119,10 +121,27 @@ class FR3(Robot):
             raise
         obs: dict[str, Any] = {k: float(v) for k, v in zip(JOINT_KEYS, q, strict=True)}
         obs[GRIPPER_KEY] = gripper_width
-        obs.update(self.backend.read_images())
+        shapes = self._camera_shapes
+        try:
+            obs.update(self.backend.read_images())
+        except (RuntimeError, TimeoutError, OSError) as e:
+            obs.update({name: self._blank_frame(name, shapes[name], e) for name in self.config.sim_cameras})
         for name, cam in self.cameras.items():
-            obs[name] = cam.read_latest()
+            try:
+                obs[name] = cam.read_latest()
+            except (RuntimeError, TimeoutError, OSError, ConnectionError) as e:  # NotConnectedError is one
+                obs[name] = self._blank_frame(name, shapes[name], e)
         return obs
+
+    def _blank_frame(self, name: str, shape: tuple[int, int, int], error: Exception) -> np.ndarray:
+        """What a camera that delivered nothing contributes: a black frame, logged once per episode. An FDP
+        policy with the camera de-prioritised then acts on its base (--policy.on_deprioritized_failure);
+        the joint-delta guard checks every command as always."""
+        if name not in self._failed_cameras:
+            self._failed_cameras.add(name)
+            logger.warning("CAMERA FAILURE: '%s' delivered no frame (%s: %s); passing black frames on until it "
+                           "recovers", name, type(error).__name__, error)
+        return np.zeros(shape, dtype=np.uint8)
 
     def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
         """Guard-check the 7 joint targets against the measured joints, then command them.
@@ -161,6 +180,7 @@ class FR3(Robot):
         self.backend.reset(np.asarray(self.config.home_joints if joints is None else joints, dtype=float))
         self.guard.reset()
         self.n_sent = 0
+        self._failed_cameras.clear()
 
     def disconnect(self) -> None:
         if self.config.backend == "real" and self.backend.connected and not self.guard.tripped:
