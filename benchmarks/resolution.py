@@ -237,7 +237,7 @@ def measure(args, workdir: Path, roots: dict[str, Path]) -> str:
     base_name = "FDP base (prop>vision)"
     if base_name in results:  # the same base on the 480x640 data's camera-free view (the README's recipe)
         view = camera_free_view(roots["480x640"], workdir / "arm-480x640-state")
-        log = lerobot_train(view, workdir / "base-view-480x640", args, total, "--policy.priority=prop>vision")
+        log = lerobot_train(view, workdir / "base-view-480x640", args, total, "--policy.priority=prop")  # no camera
         results[f"{base_name}, on the camera-free view of the 480x640 data"] = {
             "96x96": results[base_name]["96x96"], "480x640": step_seconds(log, args.warmup)}
     lines = [

@@ -108,3 +108,39 @@ def test_a_left_over_of_the_wrong_shape_fails_naming_it():
     policy = policy_with_weights()
     with pytest.raises(ValueError, match=rf"prev_chunk_left_over has shape \(4, 5\); expected \(L, {ACTION_DIM}\)"):
         policy.predict_action_chunk(single_frame(), inference_delay=1, prev_chunk_left_over=torch.ones(4, 5))
+
+
+@pytest.mark.slow
+def test_lerobot_rollout_runs_fdp_with_rtc_on_the_simulated_fr3(tmp_path):
+    """`lerobot-rollout --inference.type=rtc`: LeRobot's RTC engine (a background inference thread,
+    its action queue) drives the simulated FR3 with a tiny FDP policy through the guard."""
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from benchmarks.chunk_boundaries import record
+
+    bin_dir = Path(sys.executable).parent
+    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+
+    def run(args):
+        proc = subprocess.run([str(a) for a in args], env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+        return proc.stdout + proc.stderr
+
+    record(tmp_path / "data", episodes=2, steps=12, seed=0)
+    run([bin_dir / "lerobot-train", "--dataset.repo_id=local/fr3_two_goal_reach", f"--dataset.root={tmp_path / 'data'}",
+         "--policy.type=fdp", "--policy.priority=prop", "--policy.n_obs_steps=1", "--policy.dim_model=32",
+         "--policy.n_layers=2", "--policy.n_heads=2", "--policy.device=cpu", "--policy.push_to_hub=false",
+         "--steps=4", "--batch_size=4", "--save_freq=4", "--num_workers=0", "--wandb.enable=false",
+         f"--output_dir={tmp_path / 'train'}"])
+    log = run([bin_dir / "lerobot-rollout", "--strategy.type=base",
+               f"--policy.path={tmp_path / 'train' / 'checkpoints' / 'last' / 'pretrained_model'}",
+               "--robot.type=fr3", "--robot.backend=sim", "--robot.id=fr3_sim", "--robot.sim_cameras=[]",
+               "--robot.safety_threshold=1.0", "--inference.type=rtc", "--inference.rtc.execution_horizon=6",
+               "--fps=10", "--duration=3", "--task=reach", "--return_to_initial_position=false", "--play_sounds=false"])
+    assert "RTC inference thread started" in log and "Duration limit reached" in log
+    accepted, failed = re.search(r"safety guard summary: (\d+) commands accepted, episode_failed=(\w+)", log).groups()
+    assert int(accepted) > 5 and failed == "False"
