@@ -27,7 +27,7 @@ TINY_FLAGS = [f"--policy.{key}={value}" for key, value in TINY.items()]
 
 
 def tiny_config(**overrides) -> FDPConfig:
-    return FDPConfig(input_features=dict(FEATURES), output_features=dict(ACTION_FEATURES), **{**TINY, **overrides})
+    return FDPConfig(**{"input_features": dict(FEATURES), "output_features": dict(ACTION_FEATURES), **TINY, **overrides})
 
 
 def random_batch(batch_size: int = 4, n_obs_steps: int = 2, horizon: int = 16, seed: int = 0) -> dict:

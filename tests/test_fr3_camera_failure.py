@@ -52,7 +52,7 @@ def test_a_dead_camera_makes_fdp_act_on_its_base_while_the_guard_checks_every_co
     assert "Duration limit reached" in log
     assert len(re.findall(r"CAMERA FAILURE: '(wrist|static)' delivered no frame \(RuntimeError", log)) == 2  # once each
     fallbacks = re.findall(r"FDP: de-prioritised input '(observation\.images\.\w+)' failed \(constant\)[^:]*: "
-                           r"acting on the FDP base alone", log)
+                           r"acting on the base alone", log)
     assert fallbacks, log[-3000:]
     accepted, failed = re.search(r"safety guard summary: (\d+) commands accepted, episode_failed=(\w+)", log).groups()
     sent = re.search(r"commands sent to the sim backend: (\d+)", log).group(1)

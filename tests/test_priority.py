@@ -35,6 +35,16 @@ def test_explicit_keys_comma_groups_and_rest():
     assert parse_priority("env-state", KEYS).groups == (("observation.environment_state",),)
 
 
+def test_a_chain_of_groups_resolves_level_by_level():
+    """``a>b>c``: the base reads a, level 1 reads a and b, level 2 everything, in that order."""
+    priority = parse_priority("prop>env-state>vision,tactile", KEYS)
+    state, env, wrist, front, tactile = KEYS
+    assert priority.groups == ((state,), (env,), (wrist, front, tactile))
+    assert priority.levels == ((state,), (state, env), (state, env, wrist, front, tactile))
+    assert priority.prioritized == (state,) and priority.deprioritized == (env, wrist, front, tactile)
+    assert [priority.group_of(key) for key in KEYS] == [0, 1, 2, 2, 2]
+
+
 @pytest.mark.parametrize(
     ("spec", "fragment"),
     [
@@ -44,15 +54,15 @@ def test_explicit_keys_comma_groups_and_rest():
         ("prop,,vision", "group 1 is empty"),
         ("prop>prop,vision", "'observation.state' is in group 1 and group 2"),
         ("prop>pcd", "'pcd' matches no input feature"),
-        ("prop>vision>tactile", "3 groups"),
+        ("prop>vision>pcd", "'pcd' matches no input feature"),
+        ("prop>vision>prop", "'observation.state' is in group 1 and group 3"),
     ],
 )
 def test_bad_priority_names_the_problem(spec, fragment):
     with pytest.raises(ValueError) as error:
         parse_priority(spec, KEYS)
     assert fragment in str(error.value)
-    if "groups" not in fragment:
-        assert "observation.images.wrist" in str(error.value)  # lists the available keys
+    assert "observation.images.wrist" in str(error.value)  # lists the available keys
 
 
 SYNTAX_ERRORS = [
@@ -60,8 +70,8 @@ SYNTAX_ERRORS = [
     (">vision", "group 1 is empty"),
     ("", "group 1 is empty"),
     ("prop,,vision", "group 1 is empty"),
-    (">>", "3 groups"),
-    ("prop>vision>tactile", "3 groups"),
+    (">>", "group 1 is empty"),
+    ("prop>>vision", "group 2 is empty"),
     ("prop>lidar", "unknown modality 'lidar'"),
 ]
 

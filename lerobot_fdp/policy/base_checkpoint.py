@@ -11,7 +11,9 @@ A residual-phase ``FDPConfig`` names its base with ``base_path``. This module
 3. checks the run's features against the base's: the same keys, shapes and order (the encoders
    concatenate features in priority order, so another order would scramble the conditioning);
 4. loads the weights: the base, to freeze it; or base and residual of a residual checkpoint, whose
-   residual is then fine-tuned (few-shot adaptation) (``load_base``);
+   residual is then fine-tuned (few-shot adaptation); or every level of a residual checkpoint whose
+   priority has one group fewer than the run's, all frozen under a new residual level (chained
+   priorities) (``load_base``);
 5. pins the base's normalisation statistics in the processors (``pinned_base_stats``), and refuses
    ``lerobot-train --policy.path=<residual checkpoint>``, which would not
    (``refuse_generic_fine_tuning``).
@@ -112,6 +114,31 @@ class BaseCheckpoint:
     def is_residual(self) -> bool:
         return self.config.phase == "residual"
 
+    def role_in(self, config) -> str:
+        """What the checkpoint is to the residual run ``config``: ``base`` (a base checkpoint: the
+        run's base), ``adapted`` (a residual checkpoint with the run's groups: its top residual is
+        fine-tuned) or ``lower_levels`` (a residual checkpoint with one group fewer: frozen whole
+        under the run's new level). Raises for any other pairing, naming both priorities."""
+        ours, theirs = len(config.resolved_priority.groups), len(self.config.resolved_priority.groups)
+        if not self.is_residual:
+            if ours == 2:
+                return "base"
+            previous = ">".join(config.priority.split(">")[:-1])
+            raise ValueError(
+                f"--policy.priority='{config.priority}' has {ours} groups: each residual level trains over the "
+                f"level below it, so --policy.base_path must be a residual checkpoint of priority '{previous}', "
+                f"not the base checkpoint '{self.source}'. Train '{previous}' over this base first."
+            )
+        if ours == theirs:
+            return "adapted"
+        if ours == theirs + 1:
+            return "lower_levels"
+        raise ValueError(
+            f"--policy.priority='{config.priority}' ({ours} groups) cannot train over '{self.source}' "
+            f"(priority '{self.config.priority}', {theirs} groups): give the same groups to fine-tune its "
+            f"residual, or exactly one group more to add a residual level over it."
+        )
+
     def adopt_architecture_into(self, config) -> None:
         """Set ``config``'s unset base-defined fields to the base's; raise for an explicit value that
         differs (``crop_shape=None`` counts as unset)."""
@@ -128,8 +155,19 @@ class BaseCheckpoint:
                 )
 
     def check_features(self, config) -> None:
-        """The run must feed the base the features it was trained on: same keys, shapes, order."""
-        keys = config.used_keys if self.is_residual else config.base_keys
+        """The run must feed the checkpoint the features it was trained on: same keys, shapes, order
+        (for lower levels: the same groups too, each level reading what it was trained on)."""
+        role = self.role_in(config)
+        priority = config.resolved_priority
+        keys = {"base": config.base_keys, "adapted": config.used_keys, "lower_levels": priority.levels[-2]}[role]
+        theirs_groups = self.config.resolved_priority.groups
+        if role != "base" and priority.groups[: len(theirs_groups)] != theirs_groups:
+            what = "adds a level to" if role == "lower_levels" else "adapts"
+            raise ValueError(
+                f"--policy.priority='{config.priority}' must start with the groups of the checkpoint it {what}, "
+                f"'{self.source}' (priority '{self.config.priority}' = {[list(g) for g in theirs_groups]}); "
+                f"got {[list(g) for g in priority.groups]}."
+            )
         ours = {key: list(config.input_features[key].shape) for key in keys}
         theirs = {key: list(self.config.input_features[key].shape) for key in self.config.used_keys}
         if list(ours) != list(theirs) and sorted(ours.items()) == sorted(theirs.items()):
@@ -149,19 +187,30 @@ class BaseCheckpoint:
             config.composition,
             config.zero_layer,
         ):
+            what = "Adapting" if role == "adapted" else "Adding a residual level to"
             raise ValueError(
-                f"Adapting '{self.source}' needs --policy.composition={self.config.composition} and "
+                f"{what} '{self.source}' needs --policy.composition={self.config.composition} and "
                 f"--policy.zero_layer={self.config.zero_layer}; got {config.composition} and {config.zero_layer}."
             )
 
     def load_weights_into(self, policy: torch.nn.Module) -> None:
-        """The base's weights into ``policy.base`` (a residual checkpoint's: into the whole policy)."""
+        """The checkpoint's weights into ``policy``: a base's into ``policy.base``; an adapted
+        residual checkpoint's into the whole policy; lower levels' into the base and the frozen
+        residual levels (the checkpoint's trained residual becomes the top frozen one), leaving the
+        new level as initialised."""
         state = load_file(self.directory / WEIGHTS_NAME)
-        if self.is_residual:
+        role = self.role_in(policy.config)
+        new_level = ()
+        if role == "adapted":
             target = policy
-        else:
+        elif role == "base":
             target, state = policy.base, {k.removeprefix("base."): v for k, v in state.items() if k.startswith("base.")}
+        else:
+            target, top = policy, f"frozen_residuals.{len(policy.frozen_residuals) - 1}."
+            state = {top + k.removeprefix("residual.") if k.startswith("residual.") else k: v for k, v in state.items()}
+            new_level = tuple(f"residual.{name}" for name in policy.residual.state_dict())
         missing, unexpected = target.load_state_dict(state, strict=False)
+        missing = [name for name in missing if name not in new_level]
         if missing or unexpected:
             raise ValueError(
                 f"The base checkpoint '{self.source}' does not fit this architecture: "

@@ -72,8 +72,11 @@ class FDPConfig(PreTrainedConfig):
         group it conditions on every modality jointly: the DP-DiT baseline.
       - ``residual``: takes the base from ``base_path``, freezes it and trains a residual on all
         modalities with ``||eps - eps_theta(y^{1:k}) - eps_phi(y^{1:M})||^2``; sampling uses
-        ``eps_theta + eps_phi``. If ``base_path`` is itself a residual-phase checkpoint, its residual
-        is fine-tuned (few-shot adaptation) and its normalisation is kept.
+        ``eps_theta + eps_phi``. If ``base_path`` is itself a residual-phase checkpoint with the same
+        priority groups, its residual is fine-tuned (few-shot adaptation) and its normalisation is
+        kept; if ``priority`` has one group more than it (``prop>env-state>vision`` over a
+        ``prop>env-state`` checkpoint), the whole checkpoint is frozen and a new residual level is
+        trained on every group over it (chained priorities).
       - ``cfg``: classifier-free guidance baseline: one DiT on all modalities with the
         de-prioritised group dropped with probability ``cfg_drop_prob`` during training, sampled
         with ``(1 + w) eps(y^{1:M}) - w eps(y^{1:k})``, ``w = cfg_weight``.
@@ -95,7 +98,10 @@ class FDPConfig(PreTrainedConfig):
             must see its inputs normalised as in its training, so a residual phase takes the base's.
         priority: The modality order, ``prioritised>rest`` (e.g. ``prop>vision``, ``vision>tactile``;
             see ``lerobot_fdp.policy.priority``). One group (``prop,vision``) conditions one model on
-            everything. Within a group, features are concatenated in the order written.
+            everything. More than two groups (``prop>env-state>vision``) chain the factorisation: a
+            base on the first group and one residual level per further group, each level trained by
+            its own run over the frozen levels below it (``base_path``); ``cfg`` and ``poco`` take
+            two groups. Within a group, features are concatenated in the order written.
         phase: ``base``, ``residual`` or ``cfg`` (above).
         composition: Residual phase: how base and residual are joined. ``blockwise`` (paper Fig. [c]:
             a ViT residual added to the base's blocks through zero layers), ``output`` (Fig. [b]: a
@@ -103,9 +109,9 @@ class FDPConfig(PreTrainedConfig):
             independently on all modalities, sampled with ``eps_theta + poco_weight * eps_phi``).
         zero_layer: Block-wise composition: the zero layer mapping each residual block's observation
             tokens onto the base's action tokens, ``conv`` (token-mixing 1x1 conv) or ``linear``.
-        base_path: Residual phase: the base checkpoint. A checkpoint folder (``.../pretrained_model``,
-            ``out/checkpoints/last``), a ``lerobot-train`` run folder with ``base_selection=validation``,
-            or a hub repo id.
+        base_path: Residual phase: the base checkpoint (for a chain, the previous level's
+            checkpoint). A checkpoint folder (``.../pretrained_model``, ``out/checkpoints/last``), a
+            ``lerobot-train`` run folder with ``base_selection=validation``, or a hub repo id.
         base_source: Where the base came from, recorded once its weights live inside this policy (a
             saved residual checkpoint no longer needs ``base_path``). Set by the policy, not by users.
         base_selection: ``last``: ``base_path`` is the checkpoint to use; ``validation``: ``base_path``
@@ -426,6 +432,12 @@ class FDPConfig(PreTrainedConfig):
         return priority.all_keys if self.phase == "cfg" else priority.prioritized
 
     @property
+    def n_residual_levels(self) -> int:
+        """Residual networks the policy holds: one per priority group after the first in the residual
+        phase (the last one trained, the others frozen), none otherwise."""
+        return len(self.resolved_priority.groups) - 1 if self.phase == "residual" else 0
+
+    @property
     def used_keys(self) -> tuple[str, ...]:
         """Input keys the policy reads (and a checkpoint of it holds weights and statistics for):
         the prioritised group for a base, every group otherwise."""
@@ -476,6 +488,13 @@ class FDPConfig(PreTrainedConfig):
         if self.phase != "base" and len(priority.groups) < 2:
             raise ValueError(
                 f"phase={self.phase} needs two priority groups (e.g. 'prop>vision'); got '{self.priority}'."
+            )
+        chained = len(priority.groups) > 2
+        if chained and (self.phase == "cfg" or (self.phase == "residual" and self.composition == "poco")):
+            method = "phase=cfg" if self.phase == "cfg" else "composition=poco"
+            raise ValueError(
+                f"--policy.priority='{self.priority}' has {len(priority.groups)} groups, but {method} composes "
+                "two (prioritised>rest); chained priorities take --policy.composition=blockwise or output."
             )
         for key in priority.all_keys:
             shape = tuple(self.input_features[key].shape)

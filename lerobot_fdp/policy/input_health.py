@@ -33,18 +33,22 @@ MISSING, NON_FINITE, CONSTANT, FROZEN = "missing", "non-finite", "constant", "fr
 @dataclass
 class Failures:
     """A chunk's verdict: ``failed`` (B,) bool, any de-prioritised input failed in that sample;
-    ``reasons``: {key: reason} for the keys that failed in at least one sample."""
+    ``reasons``: {key: reason} for the keys that failed in at least one sample, ``samples``: {key:
+    (B,) bool} the samples in which each of them failed."""
 
     failed: Tensor
     reasons: dict[str, str] = field(default_factory=dict)
+    samples: dict[str, Tensor] = field(default_factory=dict)
 
 
 class InputMonitor:
     """Per-sample failure detection for ``keys`` (the de-prioritised inputs); ``image_keys`` among
-    them are also checked for constant and frozen frames."""
+    them are also checked for constant and frozen frames. ``fallback``: what the policy acts on
+    instead, as the logs say it."""
 
-    def __init__(self, keys, image_keys, frozen_steps: int | None):
+    def __init__(self, keys, image_keys, frozen_steps: int | None, fallback: str = "the base alone"):
         self.keys = tuple(keys)
+        self.fallback = fallback
         self.image_keys = tuple(key for key in self.keys if key in set(image_keys))
         self.frozen_steps = frozen_steps
         self.total = Counter()  # "chunks", "fallback_chunks", and per "key: reason"
@@ -54,7 +58,7 @@ class InputMonitor:
     def reset(self) -> None:
         """Start a new episode: log the finished one's fallbacks, forget the frame history."""
         if getattr(self, "episode", None) and self.episode["fallback_chunks"]:
-            logger.warning("FDP fallback: %s", self.summary(self.episode))
+            logger.warning("FDP fallback: %s", self.summary(self.episode, self.fallback))
         self.episode = Counter()
         self._logged: set[tuple[str, str]] = set()
         self._last_frame: dict[str, Tensor] = {}
@@ -80,7 +84,7 @@ class InputMonitor:
     def check(self, observations: dict[str, Tensor | None], batch_size: int, device) -> Failures:
         """The failures of one chunk's window: ``observations`` {key: (B, T, ...) or None if missing}."""
         failed = torch.zeros(batch_size, dtype=torch.bool, device=device)
-        reasons = {}
+        reasons, samples = {}, {}
         for key in self.keys:
             x = observations.get(key)
             if x is None:
@@ -89,8 +93,8 @@ class InputMonitor:
                 reason, bad = self._failure_of(key, x)
             if bool(bad.any()):
                 failed |= bad
-                reasons[key] = reason
-        return Failures(failed, reasons)
+                reasons[key], samples[key] = reason, bad
+        return Failures(failed, reasons, samples)
 
     def _failure_of(self, key: str, x: Tensor) -> tuple[str | None, Tensor]:
         """The first failure found in ``x`` (B, T, ...) and the (B,) samples it affects."""
@@ -120,24 +124,24 @@ class InputMonitor:
         if failures.reasons and not self._total_logged_at_exit:
             # The totals at exit, e.g. of lerobot-eval (no reset follows its last episode); the counter,
             # not the monitor: the policy is gone by then.
-            atexit.register(_log_total, self.total)
+            atexit.register(_log_total, self.total, self.fallback)
             self._total_logged_at_exit = True
         for key, reason in failures.reasons.items():
             if (key, reason) not in self._logged:
                 self._logged.add((key, reason))
-                action = "acting on the FDP base alone for those samples" if fell_back else "acting on it as it is"
+                action = f"acting on {self.fallback} for those samples" if fell_back else "acting on it as it is"
                 logger.warning("FDP: de-prioritised input '%s' failed (%s) in %d of %d samples: %s.",
                                key, reason, n_failed, failures.failed.numel(), action)
 
     @staticmethod
-    def summary(counts: Counter) -> str:
+    def summary(counts: Counter, fallback: str = "the base alone") -> str:
         reasons = ", ".join(f"{name} x{n}" for name, n in counts.items() if ":" in name)
-        return f"{counts['fallback_chunks']} of {counts['chunks']} chunks acted on the base alone ({reasons or 'none'})"
+        return f"{counts['fallback_chunks']} of {counts['chunks']} chunks acted on {fallback} ({reasons or 'none'})"
 
 
-def _log_total(total: Counter) -> None:
+def _log_total(total: Counter, fallback: str) -> None:
     raise_exceptions, logging.raiseExceptions = logging.raiseExceptions, False  # a handler may be closed by now
     try:
-        logger.warning("FDP fallback total: %s", InputMonitor.summary(total))
+        logger.warning("FDP fallback total: %s", InputMonitor.summary(total, fallback))
     finally:
         logging.raiseExceptions = raise_exceptions

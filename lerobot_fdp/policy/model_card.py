@@ -15,6 +15,18 @@ _COMPOSITION = {
 }
 
 
+def _levels(config) -> list[str]:
+    """One line per level of a residual-phase checkpoint: the base, the frozen residual levels, the top."""
+    priority, top = config.resolved_priority, config.n_residual_levels
+    lines = []
+    for index, keys in enumerate(priority.levels[: top + 1]):
+        role = "base" if index == 0 else "residual"
+        state = "trained last, the level this checkpoint adds" if index == top else "frozen"
+        inputs = ", ".join(f"`{key}`" for key in keys)
+        lines.append(f"  {index}. level {index}, {role} ({state}): {inputs}")
+    return lines
+
+
 def build_model_card(config, dataset_repo_id: str | None, license: str | None = None, tags=None) -> ModelCard:
     """A card that states the priority order, the composition and how to evaluate the policy."""
     priority = config.resolved_priority
@@ -48,10 +60,13 @@ def build_model_card(config, dataset_repo_id: str | None, license: str | None = 
         f"- **Phase / method:** `{config.phase}`: {method}",
     ]
     if config.phase == "residual":
+        below = "the base" if config.n_residual_levels == 1 else "the levels below the top one"
         lines += [
             f"- **Composition:** `{config.composition}`"
             + (f", zero layer `{config.zero_layer}`" if config.composition == "blockwise" else ""),
-            f"- **Base checkpoint:** `{config.base_source or config.base_path}` (its weights are included here)",
+            f"- **Trained over:** `{config.base_source or config.base_path}` ({below}; its weights are included here)",
+            "- **Levels** (each predicts noise on the inputs listed; sampling adds them up):",
+            *_levels(config),
         ]
     lines += [
         f"- **Backbone:** DiT, {config.n_layers} layers, {config.n_heads} heads, width {config.dim_model}; "

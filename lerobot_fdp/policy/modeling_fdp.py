@@ -28,7 +28,7 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
 from lerobot_fdp.nn.conditional_dit import ConditionalDiT
@@ -52,7 +52,12 @@ TRAINING_STATE_FORMAT = "1"
 
 class FDPPolicy(PreTrainedPolicy):
     """Base DiT ``eps_theta(x_t, y^{1:k}, t)`` plus, in the residual phase, a residual
-    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled by DDIM on their sum."""
+    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled by DDIM on their sum.
+
+    With a chained priority (``a>b>c``) the residual phase holds one residual per group after the
+    first: ``frozen_residuals`` (levels 1 .. n-2, each on the groups up to its own, trained by
+    earlier runs) and ``residual``, the level this run trains on every group; the prediction is the
+    base's plus every level's (block-wise: every level's block outputs added to the base's blocks)."""
 
     config_class = FDPConfig
     name = "fdp"
@@ -75,7 +80,7 @@ class FDPPolicy(PreTrainedPolicy):
         self._draw_seed = torch.initial_seed()
         self._saving_for_hub = False
 
-        priority = config.resolved_priority
+        priority = self._priority = config.resolved_priority
         features = config.input_features
         action_dim = config.action_feature.shape[0]
         self.input_keys = config.used_keys
@@ -85,6 +90,7 @@ class FDPPolicy(PreTrainedPolicy):
             self.deprioritized_keys if config.phase != "base" else (),
             config.image_features,
             config.frozen_input_steps,
+            fallback="the levels below the failed input's group" if config.n_residual_levels > 1 else "the base alone",
         )
         self.base = ConditionalDiT(
             {key: features[key] for key in config.base_keys},
@@ -92,12 +98,16 @@ class FDPPolicy(PreTrainedPolicy):
             config,
             droppable=priority.deprioritized if config.phase == "cfg" else (),
         )
-        self.residual = self._make_residual({key: features[key] for key in priority.all_keys}, action_dim)
+        # Residual levels 1 .. n-1 of an n-group priority: the last is trained, the others are frozen.
+        levels = [{key: features[key] for key in keys} for keys in priority.levels[1 : config.n_residual_levels + 1]]
+        self.frozen_residuals = nn.ModuleList(self._make_residual(level, action_dim) for level in levels[:-1])
+        self.residual = self._make_residual(levels[-1], action_dim) if levels else None
         if config.phase == "residual":
             if config.base_path is not None:  # else a saved residual checkpoint: the base is in its weights
                 load_base(self)
-            self.base.requires_grad_(False)
-            self.base.eval()
+            for frozen in (self.base, self.frozen_residuals):
+                frozen.requires_grad_(False)
+                frozen.eval()
 
         self.noise_scheduler = DDPMScheduler(
             num_train_timesteps=config.num_train_timesteps,
@@ -119,8 +129,6 @@ class FDPPolicy(PreTrainedPolicy):
 
     def _make_residual(self, features, action_dim: int):
         config = self.config
-        if config.phase != "residual":
-            return None
         if config.composition == "blockwise":
             return BlockwiseResidual(
                 features,
@@ -244,11 +252,12 @@ class FDPPolicy(PreTrainedPolicy):
         return True
 
     def _residual_weight(self, observations: dict[str, Tensor | None], record: bool = True) -> Tensor | None:
-        """The residual's weight per sample for one chunk, (B,): ``residual_scale``, and 0 where a
-        de-prioritised input failed and ``on_deprioritized_failure=base``; None for the plain
-        composition (scale 1, nothing failed) and for a base. Failed inputs are replaced by zeros
-        (in place, in ``observations``) so that the residual's encoders stay finite. ``record``:
-        count the chunk and log its failures (not for a diagnostic re-run of a chunk)."""
+        """Each residual level's weight per sample for one chunk, (B, L) (cfg: the guidance term's,
+        L = 1): ``residual_scale``, and 0 where a de-prioritised input that the level reads failed
+        and ``on_deprioritized_failure=base`` (a chain keeps the levels below the failed input's
+        group); None for the plain composition (scale 1, nothing failed) and for a base. Failed
+        inputs are replaced by zeros (in place, in ``observations``) so that the encoders stay
+        finite. ``record``: count the chunk and log its failures (not for a diagnostic re-run)."""
         config = self.config
         if config.phase == "base":
             return None
@@ -266,9 +275,13 @@ class FDPPolicy(PreTrainedPolicy):
             self._monitor.record(failures, fell_back=fall_back)
         if not (fall_back and failures.reasons) and config.residual_scale == 1.0:
             return None
-        weight = torch.full((batch,), float(config.residual_scale), device=device)
+        levels = max(config.n_residual_levels, 1)
+        weight = torch.full((batch, levels), float(config.residual_scale), device=device)
         if fall_back and failures.reasons:
-            weight = weight.masked_fill(failures.failed, 0.0)
+            priority = self._priority
+            for key, failed in failures.samples.items():  # level j reads groups 0 .. j
+                reads = torch.arange(1, levels + 1, device=device) >= priority.group_of(key)  # (L,)
+                weight = weight.masked_fill(failed[:, None] & reads[None, :], 0.0)
             for key in failures.reasons:
                 x = observations[key]
                 if x is None:
@@ -335,10 +348,11 @@ class FDPPolicy(PreTrainedPolicy):
 
     def train(self, mode: bool = True) -> Self:
         """Eval mode swaps the EMA weights in; train mode swaps the trained ones back. The
-        frozen base always stays in eval mode."""
+        frozen base and frozen residual levels always stay in eval mode."""
         super().train(mode)
         if self.config.phase == "residual":
             self.base.eval()
+            self.frozen_residuals.eval()
         self._set_ema_weights(not mode)
         if mode:
             self._validation.close_round()
@@ -452,8 +466,15 @@ class FDPPolicy(PreTrainedPolicy):
 
     # --- noise prediction -------------------------------------------------------------------
 
-    def _context(self, observations: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
-        """Observation encodings, computed once per chunk: (base conditioning, residual context)."""
+    @property
+    def residual_levels(self) -> list[nn.Module]:
+        """The residual networks, lowest level first: the frozen ones, then the trained one."""
+        return [*self.frozen_residuals, self.residual] if self.residual is not None else []
+
+    def _context(self, observations: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, ...] | Tensor | None]:
+        """Observation encodings, computed once per chunk: (base conditioning, one context per
+        residual level); cfg: (conditioning on all inputs, on the prioritised ones); a base: (its
+        conditioning, None)."""
         base_cond = self.base.encode(observations)
         if self.config.phase == "cfg":
             batch = base_cond.shape[0]
@@ -462,8 +483,9 @@ class FDPPolicy(PreTrainedPolicy):
                 for key in self.deprioritized_keys
             }
             return base_cond, self.base.encode(observations, drop_all)
-        residual_context = None if self.residual is None else self.residual.encode(observations)
-        return base_cond, residual_context
+        if self.config.phase == "base":
+            return base_cond, None
+        return base_cond, tuple(level.encode(observations) for level in self.residual_levels)
 
     def _predicted_noise(
         self,
@@ -475,10 +497,10 @@ class FDPPolicy(PreTrainedPolicy):
     ) -> Tensor:
         """The sampling rule of each method. (B, H, A) -> (B, H, A). ``modulations``: this step's
         precomputed AdaLN modulations (``_step_modulations``), else they are computed here.
-        ``residual_weight`` (B,): the residual's (cfg: the guidance term's) weight per sample
-        (``_residual_weight``); None is weight 1."""
+        ``residual_weight`` (B, L): each residual level's (cfg: the guidance term's) weight per
+        sample (``_residual_weight``); None is weight 1."""
         config = self.config
-        base_cond, other = context  # (B, D); residual context (B, S, D) or (B, D), cfg's (B, D)
+        base_cond, other = context  # (B, D); per level (B, S, D) or (B, D); cfg's (B, D)
         base_mod, residual_mod = (modulations["base"], modulations["residual"]) if modulations else (None, None)
         if config.phase == "base":
             return self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
@@ -490,21 +512,30 @@ class FDPPolicy(PreTrainedPolicy):
                 modulations=base_mod,
             )  # (2B, H, A)
             full, prioritized = both.chunk(2)  # 2 x (B, H, A)
-            if residual_weight is not None:  # (B, H, A)
+            if residual_weight is not None:  # (B, 1) -> (B, H, A)
                 return prioritized + residual_weight.view(-1, 1, 1) * (1 + config.cfg_weight) * (full - prioritized)
             return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized  # (B, H, A)
-        weight = None if residual_weight is None else residual_weight.view(-1, 1, 1).to(x.dtype)  # (B, 1, 1)
+        weights = [None] * len(other) if residual_weight is None else residual_weight.T.to(x.dtype)  # L x (B,)
+        residual_mod = residual_mod or [None] * len(other)
         if config.composition == "blockwise":
-            block_residuals = self.residual(x, timesteps, other)  # n_layers x (B, H, D)
-            if weight is not None:
-                block_residuals = [weight * r for r in block_residuals]
+            block_residuals = None  # summed over the levels, lowest first: n_layers x (B, H, D)
+            for level, level_context, weight in zip(self.residual_levels, other, weights, strict=True):
+                outputs = level(x, timesteps, level_context)  # n_layers x (B, H, D)
+                if weight is not None:
+                    outputs = [weight.view(-1, 1, 1) * r for r in outputs]
+                if block_residuals is not None:
+                    outputs = [below + r for below, r in zip(block_residuals, outputs, strict=True)]
+                block_residuals = outputs
             # (B, H, A)
             return self.base(x, timesteps, base_cond, block_residuals=block_residuals, modulations=base_mod)
-        scale = config.poco_weight if config.composition == "poco" else 1.0
-        if weight is not None:
-            scale = scale * weight
-        eps_base = self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
-        return eps_base + scale * self.residual(x, timesteps, other, modulations=residual_mod)  # (B, H, A)
+        eps = self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
+        levels = zip(self.residual_levels, other, weights, residual_mod, strict=True)
+        for level, level_context, weight, level_mod in levels:
+            scale = config.poco_weight if config.composition == "poco" else 1.0
+            if weight is not None:
+                scale = scale * weight.view(-1, 1, 1)
+            eps = eps + scale * level(x, timesteps, level_context, modulations=level_mod)  # (B, H, A)
+        return eps
 
     def _training_noise(
         self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor], uniforms: Tensor | None = None
@@ -516,7 +547,7 @@ class FDPPolicy(PreTrainedPolicy):
         if config.phase == "cfg":
             drop = self._cfg_drop(x.shape[0], x.device, uniforms)
             return self.base(x, timesteps, self.base.encode(observations, drop))
-        if config.phase == "residual" and config.composition == "poco":
+        if config.phase == "residual" and config.composition == "poco":  # two groups: one residual level
             return self.residual(x, timesteps, self.residual.encode(observations))
         return self._predicted_noise(x, timesteps, self._context(observations))
 
@@ -576,8 +607,9 @@ class FDPPolicy(PreTrainedPolicy):
 
         base = per_step(self.base.dit, torch.cat([base_cond, other]) if config.phase == "cfg" else base_cond)
         residual = [None] * len(steps)
-        if config.phase == "residual" and config.composition != "blockwise":
-            residual = per_step(self.residual.dit, other)
+        if config.phase == "residual" and config.composition != "blockwise":  # per step, one list per level
+            per_level = [per_step(level.dit, c) for level, c in zip(self.residual_levels, other, strict=True)]
+            residual = [list(step) for step in zip(*per_level, strict=True)]
         return [{"base": b, "residual": r} for b, r in zip(base, residual, strict=True)]
 
     def _denoiser(self):

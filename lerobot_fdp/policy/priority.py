@@ -1,9 +1,13 @@
 """Modality priority strings such as ``prop>vision`` mapped onto LeRobot feature keys.
 
-A priority string has two groups separated by ``>``. The first group holds the prioritised
-modalities ``y^{1:k}`` that the base policy sees; the second the de-prioritised ones
-``y^{k+1:M}`` that only the residual sees. Within a group, entries are comma-joined and each
-entry is an alias or an explicit feature key:
+A priority string has groups separated by ``>``. The first group holds the prioritised
+modalities ``y^{1:k}`` that the base policy sees; the rest the de-prioritised ones ``y^{k+1:M}``
+that only the residuals see. Two groups are the paper's factorisation (a base and one residual);
+more groups chain it (``prop>env-state>vision``): level 0 is the base on the first group, level
+``j`` a residual on the first ``j + 1`` groups over the frozen levels below it, by the chain rule
+``p(a | y^1..y^n) ∝ p(a | y^1) prod_j p(y^j | a, y^1..y^{j-1})`` that extends the paper's
+two-factor one. Within a group, entries are comma-joined and each entry is an alias or an explicit
+feature key:
 
 ==============  =========================================================
 alias           feature keys
@@ -41,7 +45,8 @@ ALIASES = (*_EXACT_ALIASES, *_PREFIX_ALIASES, REST)
 
 @dataclass(frozen=True)
 class ModalityPriority:
-    """Resolved priority: ``groups[0]`` is prioritised; ``all_keys`` is every key in priority order."""
+    """Resolved priority: ``groups[0]`` is prioritised; ``all_keys`` is every key in priority order;
+    ``levels[j]`` the keys level ``j`` reads (the first ``j + 1`` groups)."""
 
     groups: tuple[tuple[str, ...], ...]
 
@@ -57,25 +62,30 @@ class ModalityPriority:
     def all_keys(self) -> tuple[str, ...]:
         return tuple(key for group in self.groups for key in group)
 
+    @property
+    def levels(self) -> tuple[tuple[str, ...], ...]:
+        """The keys of each level: the base's (``levels[0]``), then each residual's, every one
+        reading its own group and all groups before it."""
+        return tuple(tuple(key for group in self.groups[: j + 1] for key in group) for j in range(len(self.groups)))
+
+    def group_of(self, key: str) -> int:
+        """The index of the group holding ``key``."""
+        return next(index for index, group in enumerate(self.groups) if key in group)
+
 
 FLAG = "--policy.priority"
 EXPECTED = (
-    "expected 'prioritised>rest' (one '>' at most), each group comma-joined aliases "
+    "expected 'prioritised>rest' or a chain 'first>second>...', each group comma-joined aliases "
     f"({', '.join(ALIASES)}) or feature keys ({OBS_PREFIX}<name>), e.g. 'prop>vision'"
 )
 
 
 def split_priority(spec: str) -> tuple[tuple[str, ...], ...]:
     """The entries of each group of ``spec``, checked for syntax only, so that it can run while the
-    config is parsed, before any dataset is open: at most two groups, no empty group or entry, and
-    every entry an alias or a feature key. Raises ``ValueError`` naming ``--policy.priority`` and
-    the expected form. Whether the keys exist is ``parse_priority``'s concern."""
+    config is parsed, before any dataset is open: no empty group or entry, and every entry an alias
+    or a feature key. Raises ``ValueError`` naming ``--policy.priority`` and the expected form.
+    Whether the keys exist is ``parse_priority``'s concern."""
     raw_groups = [group.strip() for group in spec.split(">")]
-    if len(raw_groups) > 2:
-        raise ValueError(
-            f"{FLAG}='{spec}' has {len(raw_groups)} groups; FDP factorises the score into a prioritised "
-            f"group and the rest, so use at most one '>' (join modalities with ','): {EXPECTED}."
-        )
     groups = []
     for index, group in enumerate(raw_groups):
         entries = tuple(entry.strip() for entry in group.split(","))
