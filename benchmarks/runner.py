@@ -4,7 +4,9 @@ train every method with ``lerobot-train`` under one budget, evaluate with ``lero
 Used by ``examples/demo.py`` (small, end to end) and ``benchmarks/evidence.py`` (the published
 benchmark; its tables and plots are ``benchmarks/report.py``). Every step is a subprocess of the
 real command; a step whose output already exists is not run again, so an interrupted benchmark
-resumes where it stopped.
+resumes where it stopped, and an interrupted training continues from its last checkpoint
+(``lerobot-train --resume=true``, which ends bit for bit where an uninterrupted run does:
+``tests/test_resume.py``).
 """
 
 from __future__ import annotations
@@ -198,6 +200,9 @@ class Runner:
         checkpoint = run / "checkpoints" / "last" / "pretrained_model"
         if (run / "wall_time.json").exists():  # written once lerobot-train has finished
             return checkpoint
+        attempts = run.parent / f"{run.name}.attempts.json"  # start times, to count an interrupted run's time
+        if (checkpoint / "train_config.json").is_file() and attempts.is_file():
+            return self._resume_training(run, attempts)
         steps = steps or self.budget.steps
         every = self.budget.validation_every or max(steps // 4, 1)
         if validated:
@@ -224,8 +229,30 @@ class Runner:
         if validated:
             command += ["--dataset.eval_split=0.1", f"--eval_steps={every}"]
         started = time.time()
+        attempts.parent.mkdir(parents=True, exist_ok=True)
+        attempts.write_text(json.dumps([started]))
         self._run(command, run.parent / f"{run.name}.train.log", run)
         (run / "wall_time.json").write_text(json.dumps({"train_s": time.time() - started}))
+        attempts.unlink()
+        return checkpoint
+
+    def _resume_training(self, run: Path, attempts: Path) -> Path:
+        """Continue an interrupted ``lerobot-train`` run from its last checkpoint with the train config
+        saved there. ``train_s`` counts each earlier attempt up to that checkpoint (the steps after it
+        are redone) plus this attempt; ``resumed_from_step`` says where it continued."""
+        checkpoint = run / "checkpoints" / "last" / "pretrained_model"
+        kept_until = (checkpoint / "model.safetensors").stat().st_mtime
+        starts = json.loads(attempts.read_text())
+        before = sum(max(0.0, min(kept_until, end) - start) for start, end in zip(starts, [*starts[1:], kept_until]))
+        step = int(checkpoint.parent.resolve().name)
+        started = time.time()
+        attempts.write_text(json.dumps([*starts, started]))
+        command = [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
+                   f"--output_dir={run}"]
+        self._run(command, run.parent / f"{run.name}.train.log", run, resume=True)
+        record = {"train_s": before + time.time() - started, "resumed_from_step": step}
+        (run / "wall_time.json").write_text(json.dumps(record))
+        attempts.unlink()
         return checkpoint
 
     def evaluate(
@@ -388,18 +415,19 @@ class Runner:
         with self._locks_guard:
             return self._locks.setdefault(output, threading.Lock())
 
-    def _run(self, command: list[str], log: Path, output: Path) -> None:
-        """Run one step into ``output``; what an interrupted earlier attempt left there is removed.
+    def _run(self, command: list[str], log: Path, output: Path, resume: bool = False) -> None:
+        """Run one step into ``output``; what an interrupted earlier attempt left there is removed,
+        unless the step ``resume``s it (its log is then appended to).
 
         The command runs in its own process group, so stopping it also stops what it started
         (``lerobot-train``'s data-loading workers); it stays in the runner's session, so ``nice``
         on the runner still ranks its steps against other work."""
-        if output.exists():
+        if output.exists() and not resume:
             shutil.rmtree(output)
         log.parent.mkdir(parents=True, exist_ok=True)
         if self.verbose:
             print(f"$ {' '.join(command)}", flush=True)
-        with open(log, "wb") as handle:
+        with open(log, "ab" if resume else "wb") as handle:
             with self._locks_guard:  # stop() either sees this step or it never starts
                 if self._stopped.is_set():
                     raise RuntimeError(f"The runner was stopped: {output} is not started.")

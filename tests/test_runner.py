@@ -9,6 +9,9 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
+import torch
+from conftest import TINY_FLAGS, write_dataset
+from safetensors.torch import load_file
 
 from benchmarks import episode_stats, evidence
 from benchmarks.report import markdown_table, plot, summarise
@@ -58,6 +61,39 @@ def test_a_base_run_with_intermediate_checkpoints_but_no_finish_is_trained_again
     assert calls == [run]  # not taken as finished
     runner.train(Task("metaworld", "push-v3"), tmp_path / "data", run, [])
     assert calls == [run]  # finished now (wall_time.json written): not run again
+
+
+@pytest.mark.slow
+def test_an_interrupted_training_continues_from_its_last_checkpoint_and_ends_as_an_uninterrupted_one(tmp_path):
+    """A kill after step 4 of 8 (the later checkpoint gone, no finish marker): the runner resumes it
+    with lerobot-train --resume=true instead of training it again, and it ends bit for bit where the
+    uninterrupted run ends; its time counts the attempt before the kill."""
+    data = write_dataset(tmp_path / "data")
+    runner = Runner(tmp_path, Budget(steps=8, batch_size=16, checkpoints=2, num_workers=0, warmup_steps=1),
+                    verbose=False)
+    task, flags = Task("metaworld", "tiny"), ["--policy.type=fdp", "--policy.priority=prop>vision,env-state",
+                                               *TINY_FLAGS]
+    whole = tmp_path / "whole"
+    runner.train(task, data, whole, flags)
+    assert not (tmp_path / "whole.attempts.json").exists()  # a finished run keeps no attempt ledger
+    cut = tmp_path / "cut"
+    shutil.copytree(whole, cut, symlinks=True)
+    (cut / "wall_time.json").unlink()
+    shutil.rmtree(cut / "checkpoints" / "000008")
+    (cut / "checkpoints" / "last").unlink()
+    (cut / "checkpoints" / "last").symlink_to("000004")
+    kept = cut / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors"
+    (tmp_path / "cut.attempts.json").write_text(json.dumps([kept.stat().st_mtime - 30.0]))  # killed 30 s in
+    kept_mtime = kept.stat().st_mtime_ns
+    checkpoint = runner.train(task, data, cut, flags)
+    assert checkpoint.resolve() == (cut / "checkpoints" / "000008" / "pretrained_model").resolve()
+    assert "Resuming data order at epoch 0, sample 64" in (tmp_path / "cut.train.log").read_text()
+    record = json.loads((cut / "wall_time.json").read_text())
+    assert record["resumed_from_step"] == 4 and record["train_s"] >= 30.0
+    assert kept.stat().st_mtime_ns == kept_mtime  # the kept checkpoint was continued, not rewritten
+    ours, theirs = (load_file(run / "checkpoints" / "000008" / "pretrained_model" / "model.safetensors")
+                    for run in (cut, whole))
+    assert set(ours) == set(theirs) and all(torch.equal(ours[key], theirs[key]) for key in ours)
 
 
 def test_demos_whose_folder_was_deleted_are_recorded_again_despite_their_done_marker(tmp_path, monkeypatch):
