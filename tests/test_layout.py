@@ -87,11 +87,16 @@ def test_the_base_checkpoint_module_does_not_import_the_config():
     assert not {"lerobot_fdp.policy.configuration_fdp", "lerobot_fdp.policy"} & graph["lerobot_fdp.policy.base_checkpoint"]
 
 
+# The one library module that starts processes: the priority search drives lerobot-train and lerobot-eval.
+PROCESS_RUNNERS = {"subprocess": ["search/runs.py"], "signal": ["search/runs.py"]}
+
+
 @pytest.mark.parametrize("module", ["subprocess", "fcntl", "signal", "multiprocessing"])
 def test_the_library_spawns_no_process_and_takes_no_file_lock(module):
-    """Process management and file locks belong to the benchmark runner (``benchmarks/``)."""
-    offenders = [str(path) for path in PACKAGE.rglob("*.py") if module in imported_modules(path)]
-    assert not offenders, offenders
+    """Process management and file locks belong to the benchmark runner (``benchmarks/``) and to the
+    priority search's runs module, nowhere else."""
+    offenders = sorted(str(path.relative_to(PACKAGE)) for path in PACKAGE.rglob("*.py") if module in imported_modules(path))
+    assert offenders == PROCESS_RUNNERS.get(module, []), offenders
 
 
 def test_fdp_config_documents_each_of_its_fields():
