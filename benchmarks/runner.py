@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_fdp.policy.priority import ALIASES
+from lerobot_fdp.search.runs import resume_command, stop_group
 
 BIN = Path(sys.executable).parent
 ENV = {
@@ -247,9 +248,7 @@ class Runner:
         step = int(checkpoint.parent.resolve().name)
         started = time.time()
         attempts.write_text(json.dumps([*starts, started]))
-        command = [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
-                   f"--output_dir={run}"]
-        self._run(command, run.parent / f"{run.name}.train.log", run, resume=True)
+        self._run(resume_command(run), run.parent / f"{run.name}.train.log", run, resume=True)
         record = {"train_s": before + time.time() - started, "resumed_from_step": step}
         (run / "wall_time.json").write_text(json.dumps(record))
         attempts.unlink()
@@ -445,7 +444,7 @@ class Runner:
                 if relay:
                     relay.join()
             except BaseException:  # Ctrl-C while this thread waits: the step must not outlive the runner
-                _stop_group(step)
+                stop_group(step)
                 raise
             finally:
                 with self._locks_guard:
@@ -472,7 +471,7 @@ class Runner:
         with self._locks_guard:
             running = list(self._steps)
         for step in running:
-            _stop_group(step)
+            stop_group(step)
 
     def run_parallel(self, unit: Callable[..., None], units: Iterable[tuple], jobs: int) -> None:
         """Run ``unit(*args)`` for every ``args`` in ``units``, ``jobs`` at a time.
@@ -502,19 +501,3 @@ class Runner:
 
 def _exit_on_signal(signum: int, frame) -> None:
     raise SystemExit(128 + signum)
-
-
-def _stop_group(step: subprocess.Popen, grace_s: float = 10.0) -> None:
-    """SIGTERM the process group of ``step``, give its leader ``grace_s`` to exit, then SIGKILL what
-    is left of the group (workers that outlive or ignore the SIGTERM)."""
-    try:
-        os.killpg(step.pid, signal.SIGTERM)
-        step.wait(timeout=grace_s)
-    except ProcessLookupError:
-        return
-    except subprocess.TimeoutExpired:
-        pass
-    try:
-        os.killpg(step.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass

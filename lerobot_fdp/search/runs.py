@@ -45,8 +45,7 @@ def train(run_dir: Path, flags: list[str]) -> str:
     log = run_dir.with_name(f"{run_dir.name}.train.log")
     if (run_dir / LAST_CONFIG).exists():
         how = "resumed"
-        command = [str(BIN / "lerobot-train"), f"--config_path={run_dir / LAST_CONFIG}", "--resume=true",
-                   f"--output_dir={run_dir}"]  # the saved config's output_dir is this folder, but say so
+        command = resume_command(run_dir)
     else:
         how = "trained"
         shutil.rmtree(run_dir, ignore_errors=True)  # killed before its first checkpoint: nothing to keep
@@ -56,6 +55,13 @@ def train(run_dir: Path, flags: list[str]) -> str:
     run_logged(command, log)
     (run_dir / TRAINED).write_text(json.dumps({"how": how, "wall_s": round(time.time() - started, 1)}) + "\n")
     return how
+
+
+def resume_command(run_dir: Path) -> list[str]:
+    """LeRobot's resume of an interrupted run from its last checkpoint: ``lerobot-train --resume=true``
+    with the train config saved there (and the folder named again: a copied run resumes in place)."""
+    return [str(BIN / "lerobot-train"), f"--config_path={run_dir / LAST_CONFIG}", "--resume=true",
+            f"--output_dir={run_dir}"]
 
 
 def validation_curve(run_dir: Path) -> list[tuple[int, float]]:
