@@ -285,7 +285,7 @@ class Runner:
             f"--env.image_size={task.image_size}",
             f"--env.shift={shift}",
             f"--env.placement={task.placement}",
-            "--env.render_size=48",  # lerobot-eval renders videos of 10 episodes every step: keep them small
+            *self._video_flags(task),
             f"--eval.n_episodes={episodes}",
             f"--eval.batch_size={min(self.budget.eval_batch, episodes)}",
             "--eval.use_async_envs=false",
@@ -303,6 +303,14 @@ class Runner:
         started = time.time()
         self._run(command, out.parent / f"{out.name}.eval.log", out)
         (out / "wall_time.json").write_text(json.dumps({"eval_s": time.time() - started}))
+
+    @staticmethod
+    def _video_flags(task: Task) -> list[str]:
+        """lerobot-eval renders videos of 10 episodes every step: with cameras they show the first
+        policy camera's own frames (no second render); state-only tasks get small ones."""
+        if not task.cameras:
+            return ["--env.render_size=48"]
+        return [f"--env.render_camera={task.cameras.split(',')[0]}", f"--env.render_size={task.image_size}"]
 
     def select_checkpoint(self, task: Task, run: Path) -> Path:
         """The checkpoint of ``run`` to test, by the rule fixed in ``Budget`` (``checkpoints``): every

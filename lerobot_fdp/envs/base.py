@@ -6,8 +6,10 @@ Observation (a dict, as ``lerobot-eval`` expects):
 - ``environment_state``: object/task state, ``(n_env,)`` float64;
 - ``pixels``: ``{camera: (H, W, 3) uint8}`` (only when cameras are requested).
 
-``render()`` returns one ``(render_size, render_size, 3) uint8`` frame of the suite's video camera
-(``lerobot-eval``'s videos). A visual shift (``shift``, see ``lerobot_fdp.envs.shifts``) edits what
+``render()`` returns one ``(render_size, render_size, 3) uint8`` frame of the video camera
+(``lerobot-eval``'s videos; ``render_camera``, by default the suite's). When that camera is one of the
+policy's cameras at the policy's image size, the video shows the frame the policy was just given
+instead of rendering it a second time (on a CPU a frame costs ~10-20 ms, most of an evaluation). A visual shift (``shift``, see ``lerobot_fdp.envs.shifts``) edits what
 the cameras see, never the simulation. Episodes are truncated after ``max_episode_steps`` steps and
 end early on success unless ``terminate_on_success=False``; ``info["is_success"]`` comes every step.
 
@@ -63,6 +65,7 @@ class FDPSimEnv(gym.Env):
         shift_severity: float = 1.0,
         render_size: int = 128,
         placement: str | float = "default",
+        render_camera: str | None = None,
     ):
         super().__init__()
         self.task = check_choice(self.task_label, self.default_task if task is None else task, self.tasks)
@@ -73,6 +76,8 @@ class FDPSimEnv(gym.Env):
                 f"object placement); tasks with a placement range: {', '.join(self.placement_tasks)}"
             )
         self.cameras = tuple(check_choice("camera", c, self.camera_specs) for c in cameras)
+        if render_camera is not None:  # else the suite's class attribute
+            self.render_camera = check_choice("render camera", render_camera, self.camera_specs)
         self._max_episode_steps = self._check_episode_steps(
             self.default_max_episode_steps if max_episode_steps is None else max_episode_steps
         )
@@ -90,6 +95,12 @@ class FDPSimEnv(gym.Env):
         self._video_renderer = FastCameraRenderer(
             self.model, render_size, render_size, {self.render_camera: self.camera_specs[self.render_camera]}
         )
+        # The video reuses the policy's frame of its camera when both are the same image.
+        self._video_is_observed = self.render_camera in self.cameras and (image_height, image_width) == (
+            render_size,
+            render_size,
+        )
+        self._observed: dict[str, np.ndarray] = {}  # the last observation's frames
         self.shift = make_shift(shift, shift_severity, SceneInfo(non_robot_geoms(self.model), self.table_region))
         self.observation_space, self.action_space = self._spaces(image_height, image_width)
         self._t = 0
@@ -144,7 +155,8 @@ class FDPSimEnv(gym.Env):
         agent_pos, env_state = self._split(flat)
         obs = {"agent_pos": agent_pos, "environment_state": env_state}
         if self.cameras:
-            obs["pixels"] = {c: self._render_camera(self._policy_renderer, c) for c in self.cameras}
+            self._observed = {c: self._render_camera(self._policy_renderer, c) for c in self.cameras}
+            obs["pixels"] = dict(self._observed)
         return obs
 
     # -- gym API --------------------------------------------------------------------------------
@@ -165,6 +177,8 @@ class FDPSimEnv(gym.Env):
         return self._observation(flat), float(reward), bool(terminated), bool(truncated), info
 
     def render(self) -> np.ndarray:
+        if self._video_is_observed and self.render_camera in self._observed:
+            return self._observed[self.render_camera].copy()
         return self._render_camera(self._video_renderer, self.render_camera)
 
     def close(self) -> None:

@@ -48,7 +48,10 @@ class _FDPSimEnvConfig(EnvConfig):
     terminate_on_success: bool = True
     shift: str = "none"
     shift_severity: float = 1.0
-    render_size: int = 128
+    render_size: int = 128  # lerobot-eval's videos: frame size
+    # The videos' camera ("" = the suite's own). A policy camera with render_size == image_size makes
+    # the videos show the policy's own frames, rendered once instead of twice a step.
+    render_camera: str = ""
     placement: str = "default"
 
     def _finish(self, n_robot: int, n_env: int, action_dim: int, valid_cameras) -> None:
@@ -61,6 +64,10 @@ class _FDPSimEnvConfig(EnvConfig):
         self.camera_list = _parse_cameras(self.cameras)
         for cam in self.camera_list:
             check_choice("camera", cam, valid_cameras)
+        if self.render_camera:
+            check_choice("render_camera", self.render_camera, valid_cameras)
+        if self.render_size <= 0:
+            raise ValueError(f"render_size must be positive, got {self.render_size}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(n_robot,)),
@@ -84,6 +91,7 @@ class _FDPSimEnvConfig(EnvConfig):
             "shift": self.shift,
             "shift_severity": self.shift_severity,
             "render_size": self.render_size,
+            "render_camera": self.render_camera or None,
             "placement": self.placement,
         }
 
@@ -96,7 +104,8 @@ class AdroitEnvConfig(_FDPSimEnvConfig):
     ``--env.cameras=top,front`` (valid: top, front, wide, corner; default none: state-only),
     ``--env.image_size=96``, ``--env.episode_length=475`` (the paper's max length; 0 means 475),
     ``--env.shift=none|color|distractor|occlusion|blackout``, ``--env.shift_severity=1.0``,
-    ``--env.placement=narrow|default|wide`` (door and relocate: the door's / ball's and target's range).
+    ``--env.placement=narrow|default|wide`` (door and relocate: the door's / ball's and target's range),
+    ``--env.render_camera=front --env.render_size=96`` (videos from a policy camera: no second render).
     """
 
     task: str = "door"
@@ -137,7 +146,8 @@ class FDPMetaworldEnvConfig(_FDPSimEnvConfig):
     ``--env.cameras=corner2`` (valid: corner, corner2, corner3, topview, behindGripper, gripperPOV),
     ``--env.image_size=96``, ``--env.episode_length=500`` (0 means 500, Metaworld's max path length),
     ``--env.shift=...``, ``--env.shift_severity=...``, ``--env.placement=narrow|default|wide`` (the
-    task's object and goal range scaled about its centre).
+    task's object and goal range scaled about its centre), ``--env.render_camera=corner2
+    --env.render_size=96`` (videos from a policy camera: no second render).
     """
 
     task: str = "push-v3"

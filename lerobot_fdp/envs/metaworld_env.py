@@ -18,6 +18,8 @@ Seeds randomise object and goal positions (``reset(seed=...)``) within the task'
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from lerobot_fdp.envs.base import FDPSimEnv
@@ -45,6 +47,20 @@ def scaled_box(box, scale: float):
     return Box(centre - scale * half, centre + scale * half, dtype=box.dtype)
 
 
+@functools.cache
+def task_benchmark(task: str):
+    """``(env class, its first training task)`` of Metaworld's MT1 benchmark for ``task`` (seed 42).
+
+    Built once per process: ``metaworld.MT1`` builds the task's env and resets it 50 times to draw
+    its goals (~1 s), and it is the same for every env of a vector env. It restores numpy's global
+    random state, so building it once changes nothing downstream.
+    """
+    import metaworld  # heavy: imported only when an env is built
+
+    mt1 = metaworld.MT1(task, seed=42)
+    return mt1.train_classes[task], mt1.train_tasks[0]
+
+
 class MetaworldFDPEnv(FDPSimEnv):
     """One Metaworld v3 task with ``agent_pos`` / ``environment_state`` / ``pixels`` observations.
 
@@ -66,11 +82,9 @@ class MetaworldFDPEnv(FDPSimEnv):
         return f"Metaworld {self.task.removesuffix('-v3').replace('-', ' ')}"
 
     def _make_inner(self):
-        import metaworld  # heavy: imported only when an env is built
-
-        mt1 = metaworld.MT1(self.task, seed=42)
-        inner = mt1.train_classes[self.task]()
-        inner.set_task(mt1.train_tasks[0])
+        env_class, first_task = task_benchmark(self.task)
+        inner = env_class()
+        inner.set_task(first_task)
         inner._freeze_rand_vec = False  # new object/goal positions every reset ...
         inner.seeded_rand_vec = True  # ... drawn from the seeded RNG
         inner._random_reset_space = scaled_box(inner._random_reset_space, self.placement_scale)
