@@ -75,7 +75,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", type=Path, default=Path("runs/eval-speed"))
     parser.add_argument("--checkpoint", type=Path, default=None)
-    parser.add_argument("--episodes", type=int, default=20, help="episodes per lerobot-eval, all in one batch")
+    parser.add_argument("--episodes", type=int, default=25, help="episodes per lerobot-eval, all in one batch")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--envs", type=int, default=25, help="envs of an evaluation, for the build figures")
     args = parser.parse_args()
