@@ -8,10 +8,11 @@ Observation (a dict, as ``lerobot-eval`` expects):
 
 ``render()`` returns one ``(render_size, render_size, 3) uint8`` frame of the video camera
 (``lerobot-eval``'s videos; ``render_camera``, by default the suite's). When that camera is one of the
-policy's cameras at the policy's image size, the video shows the frame the policy was just given
-instead of rendering it a second time (on a CPU a frame costs ~10-20 ms, most of an evaluation). A visual shift (``shift``, see ``lerobot_fdp.envs.shifts``) edits what
-the cameras see, never the simulation. Episodes are truncated after ``max_episode_steps`` steps and
-end early on success unless ``terminate_on_success=False``; ``info["is_success"]`` comes every step.
+policy's cameras at the policy's image size, the video is the frame the policy was just given rather
+than a second render of it (in software a frame costs ~10-20 ms, most of an evaluation). A visual
+shift (``shift``, see ``lerobot_fdp.envs.shifts``) edits what the cameras see, never the simulation.
+Episodes are truncated after ``max_episode_steps`` steps and end early on success unless
+``terminate_on_success=False``; ``info["is_success"]`` comes every step.
 
 A suite subclass states its facts as class attributes (tasks, cameras, dims, episode length, video
 camera, table region) and implements the hooks in the "suite hooks" section: build the inner env,
@@ -96,10 +97,7 @@ class FDPSimEnv(gym.Env):
             self.model, render_size, render_size, {self.render_camera: self.camera_specs[self.render_camera]}
         )
         # The video reuses the policy's frame of its camera when both are the same image.
-        self._video_is_observed = self.render_camera in self.cameras and (image_height, image_width) == (
-            render_size,
-            render_size,
-        )
+        self._video_is_observed = self.render_camera in self.cameras and image_height == image_width == render_size
         self._observed: dict[str, np.ndarray] = {}  # the last observation's frames
         self.shift = make_shift(shift, shift_severity, SceneInfo(non_robot_geoms(self.model), self.table_region))
         self.observation_space, self.action_space = self._spaces(image_height, image_width)
