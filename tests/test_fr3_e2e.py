@@ -81,11 +81,12 @@ def test_record_downsample_train_rollout(tmp_path):
            "PYTHONPATH": os.pathsep.join([str(fake), os.environ.get("PYTHONPATH", "")])}
     d30, d10, out = tmp_path / "fr3_sim_30hz", tmp_path / "fr3_sim_10hz", tmp_path / "train"
 
-    # 1. Record 2 episodes x 2 s at 30 Hz with the (fake) SpaceMouse.
+    # 1. Record 2 episodes x 3 s at 30 Hz with the (fake) SpaceMouse (180 frames; >= 60 even at a third of
+    #    the rate, as on a loaded machine).
     rc, log = run([BIN / "lerobot-record", *SIM_ROBOT, "--robot.control_hz=30", "--teleop.type=fr3_spacemouse",
                    TELEOP_PLUGIN, "--teleop.max_linear_speed=0.05", "--dataset.repo_id=local/fr3_sim_30hz",
                    f"--dataset.root={d30}", "--dataset.fps=30", "--dataset.single_task=push the block",
-                   "--dataset.num_episodes=2", "--dataset.episode_time_s=2", "--dataset.reset_time_s=0",
+                   "--dataset.num_episodes=2", "--dataset.episode_time_s=3", "--dataset.reset_time_s=0",
                    "--dataset.video=false", "--dataset.push_to_hub=false", "--play_sounds=false"], env)
     assert rc == 0, log[-3000:]
     assert "fake spacemouse opened" in log and "fake spacemouse closed" in log
