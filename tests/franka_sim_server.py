@@ -14,7 +14,9 @@ Two halves in one file:
   every Move / StopMove / abort / error recovery / gripper command to ``DIR/events.jsonl``. ``SIGUSR1``
   cuts the command stream for ``--cut-ms`` (commands are dropped before the server's communication
   accounting, as if the network lost them): with ``--enforce-comm-constraints`` the server then aborts
-  the motion with ``communication_constraints_violation``, as the real FCI does.
+  the motion with ``communication_constraints_violation``, as the real FCI does. ``--tolerate NAME,...``
+  stops the named motion-limit classes from aborting: each is logged to ``events.jsonl`` as
+  ``violation_tolerated`` instead (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ ARM_PORT, GRIPPER_PORT = 1337, 1338
 # a cut, 3 motion-finished datagram), q_c[7], measured q[7].
 ROW = struct.Struct("<3d7d7d")
 APPLIED, REFUSED, DROPPED, FINISHED = 0, 1, 2, 3
+# Motion-limit classes that a starved machine produces against a conforming client: with 2 cores, no
+# realtime kernel and libfranka's 1 kHz loop, franka-sim's physics and the policy sharing them, franka-sim
+# differences a command stream kinked by late states and reports hundreds of rad/s^2 (franka-sim's own
+# docs describe this for CPU contention). Seen here: 267 rad/s^2 on joint 2 while franky homes the arm.
+TIMING_ARTIFACTS = ("joint_motion_generator_velocity_discontinuity",
+                    "joint_motion_generator_acceleration_discontinuity")
 # FR3 joint ranges [rad] of the URDF franka-sim serves (its models/fr3.urdf), used as the MJCF's hard stops
 # so the simulated arm can reach every pose the FR3 can (the Panda's joint 4 stops at -0.4 rad).
 FR3_URDF_JOINT_RANGES = ((-2.7501, 2.7501), (-1.7918, 1.7918), (-2.9065, 2.9065), (-3.0481, -0.1458),
@@ -177,12 +185,14 @@ class FrankaSimProcess:
 
     ``start()`` waits (bounded) until both ports listen; ``stop()`` sends SIGINT to the server's own process
     id (its clean shutdown), then SIGKILL after ``grace_s``; ``kill()`` is SIGKILL at once (a crash);
-    ``cut_commands()`` sends SIGUSR1 (a command-stream interruption of ``cut_ms``).
+    ``cut_commands()`` sends SIGUSR1 (a command-stream interruption of ``cut_ms``). ``tolerate`` names
+    motion-limit classes (libfranka's error names) that are logged as ``violation_tolerated`` events
+    instead of aborting the motion.
     """
 
     def __init__(self, workdir: Path, *, gripper: bool = True, enforce_comm_constraints: bool = False,
-                 enforce_motion_limits: bool = False, cut_ms: float = 200.0, extra_args: tuple[str, ...] = (),
-                 venv: Path | None = None):
+                 enforce_motion_limits: bool = False, tolerate: tuple[str, ...] = (), cut_ms: float = 200.0,
+                 extra_args: tuple[str, ...] = (), venv: Path | None = None):
         self.workdir = Path(workdir)
         self.record_dir = self.workdir / "server_record"
         self.log_path = self.workdir / "server.log"
@@ -191,6 +201,7 @@ class FrankaSimProcess:
         args += [] if gripper else ["--no-gripper"]
         args += ["--enforce-comm-constraints"] if enforce_comm_constraints else ["--no-enforce-comm-constraints"]
         args += ["--enforce-motion-limits"] if enforce_motion_limits else ["--no-enforce-motion-limits"]
+        args += ["--tolerate", ",".join(tolerate)] if tolerate else []
         self.args = args + list(extra_args)
         self.venv = venv
         self.proc: subprocess.Popen | None = None
@@ -302,12 +313,24 @@ class _Recorder:
             self.flush()
 
 
-def _install_hooks(recorder: _Recorder, cut_s: float) -> None:
+def _install_hooks(recorder: _Recorder, cut_s: float, tolerate: frozenset[str] = frozenset()) -> None:
     from franka_sim import comm_constraints
     from franka_sim.franka_protocol import MoveCommand
     from franka_sim.franka_sim_server import FrankaSimServer
     from franka_sim.gripper.protocol import MoveRequest
     from franka_sim.gripper.server import FrankaGripperServer
+    from franka_sim.limits.checker import MotionLimitChecker
+
+    check = MotionLimitChecker._check_public_locked
+
+    def check_hook(self, command, joint_positions):
+        violation = check(self, command, joint_positions)
+        if violation is not None and not violation.fatal and violation.error_name in tolerate:
+            recorder.event("violation_tolerated", reason=violation.describe())
+            return None  # as if the command were clean: recorded, applied, no abort
+        return violation
+
+    MotionLimitChecker._check_public_locked = check_hook
 
     cut = {"until": 0.0}
 
@@ -394,9 +417,10 @@ def _server_main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--record-dir", required=True, type=Path)
     parser.add_argument("--cut-ms", type=float, default=200.0)
+    parser.add_argument("--tolerate", default="", help="comma-separated motion-limit classes not to abort on")
     ours, rest = parser.parse_known_args(argv)
     recorder = _Recorder(ours.record_dir)
-    _install_hooks(recorder, ours.cut_ms / 1000.0)
+    _install_hooks(recorder, ours.cut_ms / 1000.0, frozenset(filter(None, ours.tolerate.split(","))))
 
     def interrupt(signum, frame):  # SIGINT / SIGTERM: the server's own clean shutdown (KeyboardInterrupt)
         raise KeyboardInterrupt

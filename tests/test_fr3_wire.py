@@ -37,7 +37,8 @@ from lerobot_fdp.robots.fr3.config_fr3 import FR3_HOME
 from lerobot_fdp.robots.fr3.fr3 import GRIPPER_KEY, JOINT_KEYS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from franka_sim_server import APPLIED, FINISHED, FrankaSimProcess, ensure_server_venv  # noqa: E402
+from franka_sim_server import (  # noqa: E402
+    APPLIED, FINISHED, TIMING_ARTIFACTS, FrankaSimProcess, ensure_server_venv)
 
 pytestmark = pytest.mark.slow
 
@@ -390,21 +391,37 @@ def test_command_stream_cut_ends_episode_then_recovers(policy, start_server, sta
     assert any(e["event"] == "error_recovery" and e["t"] > abort["t"] for e in server.events())
 
 
+# What joint 4 walked up to -0.16 rad trips: near its upper limit (-0.1458) the FR3's position-based velocity
+# envelope shrinks to 0.036 rad/s, below what franky's deceleration towards the target commands.
+ENVELOPE_VIOLATIONS = {"joint_motion_generator_velocity_limits_violation", "joint_velocity_violation",
+                       "joint_motion_generator_position_limits_violation"}
+
+
 def test_target_rejected_by_robot_ends_episode(policy, start_server, tmp_path):
-    """Joint 4 walked towards its upper limit in guard-accepted steps: the robot's own motion limits abort."""
-    server = start_server(enforce_motion_limits=True)
+    """Joint 4 walked towards its upper limit in guard-accepted steps: the robot's own motion limits abort.
+
+    The discontinuity classes that this 2-core machine's starved 1 kHz loops produce against a conforming
+    client are tolerated (logged, not enforced), so the reflex is the one the walk causes. The walk starts
+    at the first command: every target is the measured joints plus at most 0.09 rad on joint 4, so a
+    simulated arm lagging the policy (late states on a loaded machine) cannot trip the guard first.
+    """
+    server = start_server(enforce_motion_limits=True, tolerate=TIMING_ARTIFACTS)
     root = tmp_path / "rec_rejected"
-    plant = dict(walk_at=20, walk_joint=3, walk_to=-0.16, walk_step=0.09)
+    plant = dict(walk_at=0, walk_joint=3, walk_to=-0.16, walk_step=0.09)
     rc, log = run(rollout_args(policy, *recording_args(root, 30)), env(tmp_path, **plant), timeout=150)
     assert rc != 0 and "ROBOT FAULT: the robot aborted the motion by a reflex" in log, log[-3000:]
     abort = next(e for e in server.events() if e["event"] == "abort")
-    for name in abort["reason"].split(":")[0].split("+"):  # the robot's error names reach the client's message
+    names = abort["reason"].split(":")[0].split("+")
+    assert set(names) <= ENVELOPE_VIOLATIONS, abort["reason"]
+    for name in names:  # the robot's error names reach the client's message
         assert f'"{name}"' in log, name
     accepted, failed, sent = guard_summary(log)
     assert failed and "SAFETY STOP" not in log  # the guard accepted every target; the robot refused
     entries = read_log(tmp_path / "commands.jsonl")
     assert sum("error" not in e for e in entries) == sent and len(recorded_frames(root)) == sent
-    assert entries[-1]["t"] - entries[20]["t"] < 15  # the walk started at command 20; the episode was 30 s
+    assert entries and all(e["planted"] == "walk" for e in entries)
+    assert max(e["target"][3] for e in entries) > -0.5  # the reflex came once joint 4 neared its limit
+    assert entries[-1]["t"] - entries[0]["t"] < 15  # bounded: the episode was 30 s
     assert not [e for e in server.events() if e["event"] == "move" and e["t"] > abort["t"]]
 
 
