@@ -37,17 +37,13 @@ SETTINGS = {"LeRobot 0.6.1's query": "0", "lerobot_fdp's delta query": "1"}
 
 
 def delta_timestamps(root: Path) -> dict[str, list[float]]:
-    """FDP's (and DP-DiT's) observation history and action chunk for the dataset's keys."""
+    """FDP's (and DP-DiT's) observation history and action chunk, as ``lerobot-train`` resolves them."""
     from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
 
     from lerobot_fdp.policy import FDPConfig
 
-    meta = LeRobotDatasetMetadata("local/data-speed", root=root)
-    config = FDPConfig()
-    observations = [key for key in meta.features if key.startswith("observation.")]
-    out = {key: [i / meta.fps for i in config.observation_delta_indices] for key in observations}
-    out["action"] = [i / meta.fps for i in config.action_delta_indices]
-    return out
+    return resolve_delta_timestamps(FDPConfig(), LeRobotDatasetMetadata("local/data-speed", root=root))
 
 
 def sample_ms(root: Path, switch: str, samples: int) -> float:

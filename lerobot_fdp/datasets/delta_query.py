@@ -69,7 +69,7 @@ def query_hf_dataset(self: DatasetReader, query_indices: dict[str, list[int]]) -
 def install() -> bool:
     """Replace ``DatasetReader._query_hf_dataset`` (idempotent); False when switched off by the environment."""
     if os.environ.get(ENV_SWITCH, "1") == "0":
-        DatasetReader._query_hf_dataset = _lerobot_query_hf_dataset
+        uninstall()
         return False
     DatasetReader._query_hf_dataset = query_hf_dataset
     return True
