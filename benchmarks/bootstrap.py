@@ -55,17 +55,12 @@ def paired_difference(
 
 
 def verdict(result: dict, claimed: float | None = None) -> str:
-    """One plain sentence: is the difference told apart from zero, and is a claimed gain inside the interval."""
+    """The pre-registered words for a difference the paper expects positive: it **holds** when the
+    interval excludes 0 above, **fails** when it excludes 0 below, and **cannot be told apart at this
+    scale** otherwise; a claimed gain (points) is then placed inside, above or below the interval."""
     low, high = result["ci"]
-    if low > 0:
-        sign = "ahead of the baseline (the interval excludes 0)"
-    elif high < 0:
-        sign = "behind the baseline (the interval excludes 0)"
-    else:
-        sign = "not told apart from the baseline at this scale (the interval contains 0)"
-    text = (f"{result['mean']:+.1f} points (95% CI {low:+.1f} to {high:+.1f}, {len(result["seeds"])} seed{"s" * (len(result["seeds"]) > 1)}): "
-            f"{sign}")
+    words = "holds" if low > 0 else "fails" if high < 0 else "cannot be told apart at this scale"
     if claimed is not None:
         where = "inside" if low <= claimed <= high else ("above" if claimed > high else "below")
-        text += f"; the paper's {claimed:+.0f} is {where} the interval"
-    return text + "."
+        words += f"; the paper's {claimed:+.0f} is {where} the interval"
+    return words

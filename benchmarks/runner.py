@@ -6,7 +6,7 @@ benchmark; its tables and plots are ``benchmarks/report.py``). Every step is a s
 real command; a step whose output already exists is not run again, so an interrupted benchmark
 resumes where it stopped, and an interrupted training continues from its last checkpoint
 (``lerobot-train --resume=true``, which ends bit for bit where an uninterrupted run does:
-``tests/test_resume.py``).
+``tests/test_resume.py``; after the first epoch only since ``lerobot_fdp.datasets.resume_epoch``).
 """
 
 from __future__ import annotations

@@ -19,9 +19,11 @@ def test_a_consistent_large_gap_excludes_zero_and_equal_policies_do_not():
     assert gap["ci"][0] > 35 and gap["ci"][1] < 65
     same = paired_difference({s: (30.0, 50) for s in range(5)}, {s: (30.0, 50) for s in range(5)})
     assert same["ci"][0] < 0 < same["ci"][1]
-    assert "ahead" in verdict(gap, 50) and "inside" in verdict(gap, 50) and "above" in verdict(gap, 70)
-    assert "below" in verdict(gap, 30)
-    assert "not told apart" in verdict(same)
+    assert verdict(gap) == "holds" and verdict(same) == "cannot be told apart at this scale"
+    assert verdict(gap, 50) == "holds; the paper's +50 is inside the interval"
+    assert verdict(gap, 70).endswith("above the interval") and verdict(gap, 30).endswith("below the interval")
+    behind = paired_difference({s: (20.0, 50) for s in range(5)}, {s: (70.0, 50) for s in range(5)})
+    assert verdict(behind, 40) == "fails; the paper's +40 is above the interval"
 
 
 def test_more_episodes_and_more_seeds_narrow_the_interval():

@@ -23,7 +23,9 @@ from lerobot_fdp.policy.modeling_fdp import TRAINING_STATE_FILE, FDPPolicy
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
 PRIORITY = "--policy.priority=prop>vision,env-state"
-STEPS, INTERRUPTED_AT = 8, 4  # batch 16 over 96 frames: 6 steps an epoch, so the resumed run crosses one
+# Batch 16 over 4 x (24 - 7) = 68 sampled frames: 5 steps an epoch. Interrupted inside epoch 1 (where
+# LeRobot 0.6.1 alone resumes with epoch 0's order: lerobot_fdp.datasets.resume_epoch) and crossing into epoch 2.
+STEPS, INTERRUPTED_AT = 12, 7
 
 
 def trained(policy: FDPPolicy, steps: int = 3) -> FDPPolicy:
@@ -140,7 +142,7 @@ def interrupted_and_resumed(run: Path, tmp_path: Path, keep_training_state: bool
     )
     assert log.returncode == 0, log.stderr[-3000:]
     output = log.stdout + log.stderr
-    assert f"Resuming data order at epoch 0, sample {INTERRUPTED_AT * 16}" in output
+    assert "Resuming data order at epoch 1, sample 32" in output
     assert (f"no {TRAINING_STATE_FILE}" in output) != keep_training_state
     return copy, output
 
