@@ -7,11 +7,12 @@ claim **holds** when the interval excludes 0 in the paper's direction, **fails**
 the other way, and **cannot be told apart at this scale** otherwise, the paper's size of gap (where
 it gives one) then said to be inside, above or below the interval.
 
-The paper's claims (Sec. V, robustness; Sec. IV, the block-pick S/M/L table):
+The paper's claims (its robustness experiment, and its block-pick S/M/L placement-range table):
 
 - ``prop>vision`` beats DP-DiT under visual shifts by more than 40 points (the paper: colour and
   clutter; the pre-registered headline: occlusion on the narrow range);
-- adapted with 5 demos by its residual alone, FDP stays ahead of DP-DiT fine-tuned on the same demos;
+- adapted with 5 demos by its residual alone, FDP ends ahead of DP-DiT fine-tuned on the same demos
+  (the pre-registered form; the paper reports FDP gaining 15 points from adaptation, DP-DiT 10);
 - a small placement range favours ``prop>vision``, a large one ``vision>prop``.
 
 Every shift of every comparison is printed, whether or not it was the pre-registered headline::

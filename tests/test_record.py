@@ -74,3 +74,21 @@ def test_record_until_a_number_of_successes(tmp_path, capsys):
     assert main(["--env", "adroit", "--task", "door", "--successes", "3", "--seed", "12", "--output", str(out)]) == 0
     assert LeRobotDataset("local/door", root=out).num_episodes == 3
     assert "(3/5)" in capsys.readouterr().out
+
+
+@pytest.mark.slow  # records whole episodes into a dataset, twice
+def test_the_same_seed_records_the_same_frames(tmp_path):
+    """The runner re-records a lost dataset from its seed: the frames must be the same ones (the parquet
+    files differ only in the ``datasets`` fingerprint of their header)."""
+    import pyarrow.parquet as pq
+
+    tables = []
+    for name in ("first", "again"):
+        out = tmp_path / name
+        assert main(["--env", "metaworld", "--task", "push-v3", "--successes", "1", "--cameras", "corner2",
+                     "--image-size", "32", "--placement", "narrow", "--output", str(out), "--seed", "7"]) == 0
+        tables.append(pq.read_table(out / "data" / "chunk-000" / "file-000.parquet"))
+    first, again = tables
+    assert first.num_rows > 10 and first.column_names == again.column_names
+    for column in first.column_names:
+        assert first[column].to_pylist() == again[column].to_pylist(), column
