@@ -85,8 +85,18 @@ E1_CLAIMS = (
 
 
 def per_seed(results: list[dict], policy: Policy, shift: str) -> dict[int, tuple[float, int]]:
-    return {row["seed"]: (row["success"], row["episodes"]) for row in results
-            if row["method"] == policy.method and row["priority"] == policy.priority and row["shift"] == shift}
+    """(success %, episodes) per training seed; a seed with two rows (another task or number of
+    demonstrations in the same root) is an error rather than one of them chosen silently."""
+    cells: dict[int, tuple[float, int]] = {}
+    for row in results:
+        if row["method"] == policy.method and row["priority"] == policy.priority and row["shift"] == shift:
+            if row["seed"] in cells:
+                raise ValueError(
+                    f"{policy} on {shift!r} has two rows for seed {row['seed']} (task {row['task']!r}, "
+                    f"{row['demos']} demos and another); E1's claims expect one task and one demo count a root"
+                )
+            cells[row["seed"]] = (row["success"], row["episodes"])
+    return cells
 
 
 def evaluate(claims: tuple[Claim, ...], results: dict[str, list[dict]]) -> list[dict]:

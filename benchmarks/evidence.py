@@ -31,7 +31,7 @@ import os
 import threading
 from pathlib import Path
 
-from benchmarks.report import learning_curves, markdown_table, paired, paired_table, plot, summarise
+from benchmarks.report import write_report
 from benchmarks.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, file_lock
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
@@ -63,19 +63,6 @@ def merge_row(results_file: Path, row: dict) -> list[dict]:
     partial.write_text(json.dumps(rows, indent=1))
     os.replace(partial, results_file)  # a reader never sees half a file
     return rows
-
-
-def write_report(root: Path, results: list[dict]) -> None:
-    """``results.md`` (success per cell, then paired differences against DP-DiT) and ``results.png``."""
-    summary = summarise(results)
-    text = markdown_table(summary) + "\n"
-    comparisons = paired(results)
-    if comparisons:
-        text += ("\nPaired per-seed differences against DP-DiT (same seeds, same evaluation episodes), with "
-                 "a bootstrap 95% interval over seeds and episodes (`benchmarks/bootstrap.py`):\n\n")
-        text += paired_table(comparisons) + "\n"
-    (root / "results.md").write_text(text)
-    plot(summary, root / "results.png", learning_curves(results))
 
 
 def main() -> None:

@@ -3,17 +3,22 @@ differences against DP-DiT with their bootstrap intervals (``benchmarks.bootstra
 tables and the plot (``results.md`` and ``results.png`` beside each ``results.json`` under
 ``benchmarks/results/``).
 
-Used by ``benchmarks/evidence.py``, which rewrites both after every evaluation.
+Used by ``benchmarks/evidence.py``, which rewrites both after every evaluation; to rewrite them from
+the rows on disk alone (after a change to the report, or with runners stopped)::
+
+    python -m benchmarks.report benchmarks/results/push-v3-vision-narrow benchmarks/results/push-v3-vision-wide
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import statistics
 from collections import defaultdict
 from pathlib import Path
 
 from benchmarks.bootstrap import paired_difference
-from benchmarks.runner import LABELS
+from benchmarks.runner import LABELS, file_lock
 
 
 def _task(row: dict) -> str:
@@ -104,39 +109,104 @@ def learning_curves(results: list[dict]) -> dict[str, list[tuple[int, float]]]:
     return {label: sorted((step, statistics.fmean(v)) for step, v in steps.items()) for label, steps in points.items()}
 
 
+SHIFT_ORDER = ("none", "color", "distractor", "occlusion", "blackout")
+
+
+def panels(summary: dict[tuple, dict], curves: dict | None = None) -> list[str]:
+    """The plot's panels, left to right: success against the number of demonstrations (only where a
+    task has more than one), success per scene for each (task, demos), and the learning curves."""
+    demo_counts: dict[str, set[int]] = defaultdict(set)
+    for task, demos, *_ in summary:
+        demo_counts[task].add(demos)
+    names = ["Success vs demonstrations"] if any(len(counts) > 1 for counts in demo_counts.values()) else []
+    names += [f"{task}, {demos} demos" for task, demos in sorted({key[:2] for key in summary})]
+    return names + (["Validation learning curves"] if curves else [])
+
+
+def _policy_label(method: str, priority: str) -> str:
+    return f"{LABELS.get(method, method)} {priority}".strip()
+
+
 def plot(summary: dict[tuple, dict], path: Path, curves: dict[str, list[tuple[int, float]]] | None = None) -> None:
-    """Success vs demos (default scene), success per shift (one bar per setting) and, when checkpoints
-    were selected, the validation learning curves."""
+    """The panels of ``panels``: a bar per policy and scene (mean over seeds, std as the error bar,
+    each seed a dot), success against demonstrations, and the validation learning curves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    names = panels(summary, curves)
+    fig, axes = plt.subplots(1, len(names), figsize=(6.5 * len(names), 4.8), squeeze=False)
+    axes = dict(zip(names, axes[0], strict=True))
+    if "Success vs demonstrations" in axes:
+        by_policy: dict[str, list] = defaultdict(list)
+        for (task, demos, method, priority, shift), value in sorted(summary.items()):
+            if shift == "none":
+                by_policy[f"{task} {_policy_label(method, priority)}"].append((demos, value["mean"], value["std"]))
+        ax = axes["Success vs demonstrations"]
+        for label, points in by_policy.items():
+            demos, means, stds = zip(*sorted(points), strict=True)
+            ax.errorbar(demos, means, yerr=stds, marker="o", capsize=3, label=label)
+        ax.set(xlabel="demonstrations", ylabel="success %", title="Success vs demonstrations", ylim=(-5, 105))
+        ax.legend(fontsize=6)
+    for task, demos in sorted({key[:2] for key in summary}):
+        cells = {key[2:]: value for key, value in summary.items() if key[:2] == (task, demos)}
+        policies = sorted({(method, priority) for method, priority, _ in cells})
+        shifts = sorted({shift for *_, shift in cells},
+                        key=lambda s: (SHIFT_ORDER.index(s) if s in SHIFT_ORDER else len(SHIFT_ORDER), s))
+        width = 0.8 / len(policies)
+        ax = axes[f"{task}, {demos} demos"]
+        for index, policy in enumerate(policies):
+            offset = (index - (len(policies) - 1) / 2) * width
+            present = [(x, cells[(*policy, shift)]) for x, shift in enumerate(shifts) if (*policy, shift) in cells]
+            xs = [x + offset for x, _ in present]
+            bars = ax.bar(xs, [v["mean"] for _, v in present], width * 0.92, yerr=[v["std"] for _, v in present],
+                          capsize=2, label=_policy_label(*policy))
+            for x, (_, value) in zip(xs, present, strict=True):
+                ax.scatter([x] * len(value["rates"]), value["rates"], s=6, color="black", zorder=3)
+            ax.bar_label(bars, fmt="%.0f", fontsize=5, padding=2)
+        ax.set_xticks(range(len(shifts)), shifts)
+        ax.set(ylabel="success %", ylim=(0, 105))
+        ax.set_title(f"{task}, {demos} demos (bars: mean ± std over seeds; dots: seeds)", fontsize=9)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, frameon=False)
     if curves:
-        fig, (ax_demos, ax_shift, ax_curves) = plt.subplots(1, 3, figsize=(19, 4.5))
+        ax = axes["Validation learning curves"]
         for label, points in curves.items():
             steps, success = zip(*points, strict=True)
-            ax_curves.plot(steps, success, marker="o", label=label)
-        ax_curves.set(xlabel="training step", ylabel="validation success %", title="Validation learning curves",
-                      ylim=(-5, 105))
-        ax_curves.legend(fontsize=6)
-    else:
-        fig, (ax_demos, ax_shift) = plt.subplots(1, 2, figsize=(13, 4.5))
-    by_method: dict[str, list] = defaultdict(list)
-    for (task, demos, method, priority, shift), value in sorted(summary.items()):
-        label = f"{task} {LABELS.get(method, method)} {priority}".strip()
-        if shift == "none":
-            by_method[label].append((demos, value["mean"], value["std"]))
-    for label, points in by_method.items():
-        demos, means, stds = zip(*sorted(points), strict=True)
-        ax_demos.errorbar(demos, means, yerr=stds, marker="o", capsize=3, label=label)
-    ax_demos.set(xlabel="demonstrations", ylabel="success %", title="Success vs demonstrations", ylim=(-5, 105))
-    ax_demos.legend(fontsize=6)
-    shifted = [(k, v) for k, v in sorted(summary.items())]
-    labels = [f"{LABELS.get(k[2], k[2])} {k[3]}\n{k[0]} {k[1]}d {k[4]}" for k, _ in shifted]
-    ax_shift.barh(range(len(shifted)), [v["mean"] for _, v in shifted], xerr=[v["std"] for _, v in shifted])
-    ax_shift.set_yticks(range(len(shifted)), labels, fontsize=5)
-    ax_shift.set(xlabel="success %", title="Success per setting and shift", xlim=(0, 105))
+            ax.plot(steps, success, marker="o", label=label)
+        ax.set(xlabel="training step", ylabel="validation success %", title="Validation learning curves",
+               ylim=(-5, 105))
+        ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
+
+
+def write_report(root: Path, results: list[dict]) -> None:
+    """``results.md`` (success per cell, then paired differences against DP-DiT) and ``results.png``."""
+    summary = summarise(results)
+    text = markdown_table(summary) + "\n"
+    comparisons = paired(results)
+    if comparisons:
+        text += ("\nPaired per-seed differences against DP-DiT (same seeds, same evaluation episodes), with "
+                 "a bootstrap 95% interval over seeds and episodes (`benchmarks/bootstrap.py`):\n\n")
+        text += paired_table(comparisons) + "\n"
+    (root / "results.md").write_text(text)
+    plot(summary, root / "results.png", learning_curves(results))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Rewrite results.md and results.png from each root's results.json.")
+    parser.add_argument("roots", type=Path, nargs="+", help="evidence roots (folders holding a results.json)")
+    args = parser.parse_args()
+    for root in args.roots:
+        if not (root / "results.json").is_file():
+            parser.error(f"roots: {root / 'results.json'} does not exist (expected an evidence root)")
+    for root in args.roots:
+        with file_lock(root / ".results.lock"):  # the lock the runners write their rows under
+            write_report(root, json.loads((root / "results.json").read_text()))
+        print(f"{root}: results.md, results.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -74,3 +74,11 @@ def test_the_cli_names_the_flag_of_a_missing_root_and_writes_the_table(tmp_path)
     done = subprocess.run([*command, "--output", str(out)], capture_output=True, text=True, check=True)
     assert out.read_text() == done.stdout
     assert "| narrow | occlusion (pre-registered) | FDP `prop>vision` − DP-DiT | 1 | +4 | +4.0 |" in done.stdout
+
+
+def test_a_root_with_two_rows_for_one_seed_is_an_error_not_a_silent_choice():
+    ten_demos = {**row("narrow", 0, "dp_dit", "", "occlusion", 60.0), "demos": 10}
+    twice = [row("narrow", 0, "dp_dit", "", "occlusion", 40.0), ten_demos]
+    results = {"narrow": [*twice, row("narrow", 0, "fdp_blockwise", "prop>vision", "occlusion", 50.0)]}
+    with pytest.raises(ValueError, match="DP-DiT on 'occlusion' has two rows for seed 0"):
+        evaluate(E1_CLAIMS, results)

@@ -3,6 +3,7 @@ published table, and the evidence and episode-statistics scripts' helpers."""
 
 import json
 import shutil
+import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -14,7 +15,7 @@ from conftest import TINY_FLAGS, write_dataset
 from safetensors.torch import load_file
 
 from benchmarks import episode_stats, evidence
-from benchmarks.report import markdown_table, plot, summarise
+from benchmarks.report import markdown_table, panels, plot, summarise
 from benchmarks.runner import Budget, Runner, Task
 
 # The working folder of the runner processes a test starts: where ``benchmarks`` imports from.
@@ -38,6 +39,30 @@ def test_summary_is_mean_and_std_over_seeds(tmp_path):
     plot(summary, tmp_path / "results.png")
     assert (tmp_path / "results.png").stat().st_size > 10_000
 
+
+def test_the_plot_has_a_scene_panel_per_setting_and_a_demos_panel_only_where_demos_vary():
+    one_count = summarise([row(0, 40.0), row(0, 30.0, shift="occlusion"), row(0, 10.0, method="dp_dit")])
+    assert panels(one_count) == ["door, 10 demos"]
+    two_counts = summarise([row(0, 40.0), {**row(0, 50.0), "demos": 25}])
+    assert panels(two_counts, curves={"door 10d FDP": [(250, 40.0)]}) == [
+        "Success vs demonstrations", "door, 10 demos", "door, 25 demos", "Validation learning curves"]
+
+
+
+@pytest.mark.slow  # a subprocess
+def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_missing_root(tmp_path):
+    rows = [row(0, 40.0), row(1, 60.0), row(0, 10.0, method="dp_dit"), row(1, 30.0, method="dp_dit")]
+    for row_ in rows:
+        row_["priority"] = "" if row_["method"] == "dp_dit" else row_["priority"]
+    (tmp_path / "results.json").write_text(json.dumps(rows))
+    command = [sys.executable, "-m", "benchmarks.report"]
+    subprocess.run([*command, str(tmp_path)], cwd=REPOSITORY, check=True, capture_output=True)
+    table = (tmp_path / "results.md").read_text()
+    assert "| door | 10 | FDP blockwise | prop>vision | none | 50.0 ± 10.0 | 40 / 60 | 2 |" in table
+    assert "| +30 / +30 | +30.0 |" in table  # the paired differences against DP-DiT
+    assert (tmp_path / "results.png").stat().st_size > 10_000
+    missing = subprocess.run([*command, str(tmp_path / "elsewhere")], cwd=REPOSITORY, capture_output=True, text=True)
+    assert missing.returncode == 2 and "elsewhere/results.json does not exist" in missing.stderr
 
 @pytest.mark.slow
 def test_a_step_reruns_from_scratch_over_what_an_interrupted_attempt_left(tmp_path):
@@ -161,7 +186,6 @@ def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_a_runner_waits_for_a_run_another_runner_process_is_training_and_reuses_it(tmp_path, monkeypatch):
-    import subprocess
 
     run, held = tmp_path / "seed0" / "base-prop_gt_env-state", tmp_path / "held"
     other_runner = f"""
@@ -249,7 +273,6 @@ def is_running(pid: int) -> bool:
 @pytest.mark.slow
 def test_sigterm_to_a_runner_stops_its_steps_with_their_workers_and_starts_no_more(tmp_path):
     import signal
-    import subprocess
 
     runner = subprocess.Popen(
         [sys.executable, "-c", RUNNER_OF_THREE_STEPS, str(tmp_path), STEP_WITH_A_WORKER], cwd=REPOSITORY
