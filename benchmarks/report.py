@@ -109,6 +109,7 @@ def learning_curves(results: list[dict]) -> dict[str, list[tuple[int, float]]]:
     return {label: sorted((step, statistics.fmean(v)) for step, v in steps.items()) for label, steps in points.items()}
 
 
+ROW_KEYS = {"task", "demos", "seed", "method", "priority", "shift", "success", "episodes"}
 SHIFT_ORDER = ("none", "color", "distractor", "occlusion", "blackout")
 
 
@@ -199,9 +200,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="Rewrite results.md and results.png from each root's results.json.")
     parser.add_argument("roots", type=Path, nargs="+", help="evidence roots (folders holding a results.json)")
     args = parser.parse_args()
-    for root in args.roots:
-        if not (root / "results.json").is_file():
-            parser.error(f"roots: {root / 'results.json'} does not exist (expected an evidence root)")
+    for root in args.roots:  # every root checked before any is written
+        path = root / "results.json"
+        if not path.is_file():
+            parser.error(f"roots: {path} does not exist (expected an evidence root)")
+        rows = json.loads(path.read_text())
+        if not isinstance(rows, list) or not all(isinstance(row, dict) and ROW_KEYS <= row.keys() for row in rows):
+            parser.error(f"roots: {path} is not a list of evidence rows (each with {', '.join(sorted(ROW_KEYS))})")
     for root in args.roots:
         with file_lock(root / ".results.lock"):  # the lock the runners write their rows under
             write_report(root, json.loads((root / "results.json").read_text()))

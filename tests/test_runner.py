@@ -63,6 +63,13 @@ def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_m
     assert (tmp_path / "results.png").stat().st_size > 10_000
     missing = subprocess.run([*command, str(tmp_path / "elsewhere")], cwd=REPOSITORY, capture_output=True, text=True)
     assert missing.returncode == 2 and "elsewhere/results.json does not exist" in missing.stderr
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "results.json").write_text(json.dumps({"chunks": 3}))
+    before = (tmp_path / "results.md").stat().st_mtime_ns
+    both = [*command, str(tmp_path), str(tmp_path / "other")]
+    other = subprocess.run(both, cwd=REPOSITORY, capture_output=True, text=True)
+    assert other.returncode == 2 and "other/results.json is not a list of evidence rows" in other.stderr
+    assert (tmp_path / "results.md").stat().st_mtime_ns == before  # nothing written
 
 @pytest.mark.slow
 def test_a_step_reruns_from_scratch_over_what_an_interrupted_attempt_left(tmp_path):
