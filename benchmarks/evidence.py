@@ -32,7 +32,7 @@ import threading
 from pathlib import Path
 
 from benchmarks.report import write_report
-from benchmarks.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, file_lock
+from benchmarks.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, root_lock
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",
@@ -45,11 +45,6 @@ KEY_DEFAULTS = {"placement": "default"}  # rows published before the field exist
 def row_key(row: dict) -> tuple:
     """What identifies a result: one evaluation of one trained unit."""
     return tuple(row.get(name, KEY_DEFAULTS.get(name)) for name in KEY_FIELDS)
-
-
-def root_lock(root: Path):
-    """Hold an exclusive lock on ``root`` across processes: runners that share a root take turns."""
-    return file_lock(root / ".results.lock")
 
 
 def merge_row(results_file: Path, row: dict) -> list[dict]:

@@ -18,7 +18,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from benchmarks.bootstrap import paired_difference
-from benchmarks.runner import LABELS, file_lock
+from benchmarks.runner import LABELS, root_lock
+from lerobot_fdp.envs.specs import SHIFTS
 
 
 def _task(row: dict) -> str:
@@ -109,8 +110,7 @@ def learning_curves(results: list[dict]) -> dict[str, list[tuple[int, float]]]:
     return {label: sorted((step, statistics.fmean(v)) for step, v in steps.items()) for label, steps in points.items()}
 
 
-ROW_KEYS = {"task", "demos", "seed", "method", "priority", "shift", "success", "episodes"}
-SHIFT_ORDER = ("none", "color", "distractor", "occlusion", "blackout")
+ROW_KEYS = {"task", "demos", "seed", "method", "priority", "shift", "success", "episodes", "train_s", "eval_s"}
 
 
 def panels(summary: dict[tuple, dict], curves: dict | None = None) -> list[str]:
@@ -154,7 +154,7 @@ def plot(summary: dict[tuple, dict], path: Path, curves: dict[str, list[tuple[in
         cells = {key[2:]: value for key, value in summary.items() if key[:2] == (task, demos)}
         policies = sorted({(method, priority) for method, priority, _ in cells})
         shifts = sorted({shift for *_, shift in cells},
-                        key=lambda s: (SHIFT_ORDER.index(s) if s in SHIFT_ORDER else len(SHIFT_ORDER), s))
+                        key=lambda s: (SHIFTS.index(s) if s in SHIFTS else len(SHIFTS), s))
         width = 0.8 / len(policies)
         ax = axes[f"{task}, {demos} demos"]
         for index, policy in enumerate(policies):
@@ -208,7 +208,7 @@ def main() -> None:
         if not isinstance(rows, list) or not all(isinstance(row, dict) and ROW_KEYS <= row.keys() for row in rows):
             parser.error(f"roots: {path} is not a list of evidence rows (each with {', '.join(sorted(ROW_KEYS))})")
     for root in args.roots:
-        with file_lock(root / ".results.lock"):  # the lock the runners write their rows under
+        with root_lock(root):  # the lock the runners write their rows under
             write_report(root, json.loads((root / "results.json").read_text()))
         print(f"{root}: results.md, results.png")
 

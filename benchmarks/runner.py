@@ -140,6 +140,12 @@ def file_lock(path: Path) -> Iterator[None]:
         yield
 
 
+def root_lock(root: Path):
+    """Hold an exclusive lock on an evidence root's rows across processes: the runners that share a
+    root, and ``benchmarks.report`` rewriting its tables, take turns."""
+    return file_lock(root / ".results.lock")
+
+
 @dataclass
 class Runner:
     root: Path
