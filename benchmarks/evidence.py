@@ -31,7 +31,7 @@ import os
 import threading
 from pathlib import Path
 
-from benchmarks.report import write_report
+from benchmarks.report import markdown_table, summarise, write_report
 from benchmarks.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, root_lock
 
 # What one results root is trained with: rows of another budget may not be mixed into it.

@@ -71,6 +71,23 @@ def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_m
     assert other.returncode == 2 and "other/results.json is not a list of evidence rows" in other.stderr
     assert (tmp_path / "results.md").stat().st_mtime_ns == before  # nothing written
 
+@pytest.mark.slow  # records, trains and evaluates through LeRobot's CLIs
+def test_the_evidence_command_records_trains_evaluates_and_prints_the_published_table(tmp_path):
+    root = tmp_path / "evidence"
+    command = [sys.executable, "-m", "benchmarks.evidence", "--root", str(root), "--env", "metaworld",
+               "--task", "reach-v3", "--demos", "2", "--seeds", "0", "--methods", "dp_dit", "--steps", "2",
+               "--dim", "32", "--layers", "1", "--heads", "2", "--batch-size", "4", "--episodes", "1",
+               "--episode-length", "100"]
+    result = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    [row_] = json.loads((root / "results.json").read_text())
+    assert (row_["task"], row_["demos"], row_["seed"], row_["method"], row_["episodes"]) == ("reach-v3", 2, 0, "dp_dit", 1)
+    table_row = "| reach-v3 | 2 | DP-DiT | - | none |"
+    assert table_row in (root / "results.md").read_text()
+    assert table_row in result.stdout  # the table it ends with
+    assert (root / "results.png").stat().st_size > 10_000
+
+
 @pytest.mark.slow
 def test_a_step_reruns_from_scratch_over_what_an_interrupted_attempt_left(tmp_path):
     out = tmp_path / "run"
