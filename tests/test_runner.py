@@ -71,6 +71,7 @@ def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_m
     assert other.returncode == 2 and "other/results.json is not a list of evidence rows" in other.stderr
     assert (tmp_path / "results.md").stat().st_mtime_ns == before  # nothing written
 
+
 @pytest.mark.slow  # records, trains and evaluates through LeRobot's CLIs
 def test_the_evidence_command_records_trains_evaluates_and_prints_the_published_table(tmp_path):
     root = tmp_path / "evidence"
