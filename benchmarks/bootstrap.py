@@ -45,13 +45,30 @@ def paired_difference(
     episodes_m = rng.binomial(n_m[drawn], rates_m[drawn]) / n_m[drawn]  # each drawn seed's episodes again
     episodes_b = rng.binomial(n_b[drawn], rates_b[drawn]) / n_b[drawn]
     boot = 100 * (episodes_m - episodes_b).mean(axis=1)
-    low, high = np.percentile(boot, [2.5, 97.5])
+    # Resampled means lie on a lattice (success counts over episodes over seeds) that holds 0; float sums
+    # miss a lattice point by ~1e-16, which would put an end "at" 0 on one side of it. Rounding to 1e-9
+    # points puts it back, so that an interval ending at 0 includes 0 (``verdict``).
+    low, high = np.round(np.percentile(boot, [2.5, 97.5]), 9)
     return {
         "seeds": seeds,
         "per_seed": [round(float(d), 6) for d in per_seed],
         "mean": float(per_seed.mean()),
         "ci": (float(low), float(high)),
     }
+
+
+def format_points(value: float) -> str:
+    """Success points as the tables print them: signed, one decimal. A value that one decimal would
+    round to 0 keeps its side of 0 (two significant digits), so an interval end reads as its verdict
+    does: ``+0.013`` excludes 0, ``0.0`` does not.
+
+    >>> format_points(4.44), format_points(0.0125), format_points(-0.004), format_points(-0.0)
+    ('+4.4', '+0.013', '-0.004', '0.0')
+    """
+    if value == 0:
+        return "0.0"
+    text = f"{value:+.1f}"
+    return text if float(text) != 0 else f"{value:+.2g}"
 
 
 def verdict(result: dict, claimed: float | None = None) -> str:

@@ -17,7 +17,7 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
-from benchmarks.bootstrap import paired_difference
+from benchmarks.bootstrap import format_points, paired_difference
 from benchmarks.runner import LABELS, root_lock
 from lerobot_fdp.envs.specs import SHIFTS
 
@@ -93,7 +93,7 @@ def paired_table(comparisons: dict[tuple, dict]) -> str:
         lines.append(
             f"| {task} | {demos} | {LABELS.get(method, method)} | {priority or '-'} | {shift} "
             f"| {LABELS[baseline_of(method)]} | {' / '.join(f'{d:+.0f}' for d in result['per_seed'])} "
-            f"| {result['mean']:+.1f} | {low:+.1f} to {high:+.1f} |"
+            f"| {format_points(result['mean'])} | {format_points(low)} to {format_points(high)} |"
         )
     return "\n".join(lines)
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.bootstrap import paired_difference, verdict
+from benchmarks.bootstrap import format_points, paired_difference, verdict
 from benchmarks.report import paired, paired_table
 
 
@@ -24,6 +24,27 @@ def test_a_consistent_large_gap_excludes_zero_and_equal_policies_do_not():
     assert verdict(gap, 70).endswith("above the interval") and verdict(gap, 30).endswith("below the interval")
     behind = paired_difference({s: (20.0, 50) for s in range(5)}, {s: (70.0, 50) for s in range(5)})
     assert verdict(behind, 40) == "fails; the paper's +40 is above the interval"
+
+
+def test_an_interval_end_near_zero_prints_on_the_side_of_zero_its_verdict_reads():
+    assert [format_points(v) for v in (4.44, -12.36, 0.0125, -0.004, 0.0, -0.0)] == [
+        "+4.4", "-12.4", "+0.013", "-0.004", "0.0", "0.0"]
+    # the claims table and the roots' paired table print ends this way: "+0.0 to ... holds" cannot appear,
+    # the printed lower end is above 0 exactly when the verdict says the interval excludes 0
+    for low, words in ((0.0125, "holds"), (0.0, "cannot be told apart at this scale"),
+                       (-0.01, "cannot be told apart at this scale")):
+        assert verdict({"ci": (low, 9.0)}) == words
+        assert (float(format_points(low)) > 0) == (words == "holds")
+
+
+def test_an_interval_that_ends_at_zero_includes_it():
+    # E1 `wide`, default scene, seeds 0-3: `vision>prop` against `prop>vision`. The 2.5 percentile is the
+    # lattice point 0, which float sums put at +8.7e-17 before rounding, and the verdict then read "holds".
+    ours = {0: (12.0, 50), 1: (4.0, 50), 2: (10.0, 50), 3: (2.0, 50)}
+    theirs = {0: (2.0, 50), 1: (0.0, 50), 2: (4.0, 50), 3: (2.0, 50)}
+    result = paired_difference(ours, theirs)
+    assert result["ci"][0] == 0.0 and verdict(result) == "cannot be told apart at this scale"
+    assert format_points(result["ci"][0]) == "0.0"
 
 
 def test_more_episodes_and_more_seeds_narrow_the_interval():
