@@ -38,21 +38,21 @@ def paired_difference(
     rates_b = np.array([baseline[s][0] / 100 for s in seeds])
     n_m = np.array([method[s][1] for s in seeds])
     n_b = np.array([baseline[s][1] for s in seeds])
-    per_seed = 100 * (rates_m - rates_b)
+    # Differences and resampled means lie on a lattice (success counts over episodes, over seeds) that holds
+    # 0; float arithmetic misses a lattice point by ~1e-15, which would put a mean or an interval end "at" 0
+    # on one side of it. Rounding to 1e-9 points puts it back (an interval ending at 0 includes 0: ``verdict``).
+    per_seed = np.round(100 * (rates_m - rates_b), 9)
 
     rng = np.random.default_rng(rng_seed)
     drawn = rng.integers(len(seeds), size=(resamples, len(seeds)))  # seeds with replacement
     episodes_m = rng.binomial(n_m[drawn], rates_m[drawn]) / n_m[drawn]  # each drawn seed's episodes again
     episodes_b = rng.binomial(n_b[drawn], rates_b[drawn]) / n_b[drawn]
     boot = 100 * (episodes_m - episodes_b).mean(axis=1)
-    # Resampled means lie on a lattice (success counts over episodes over seeds) that holds 0; float sums
-    # miss a lattice point by ~1e-16, which would put an end "at" 0 on one side of it. Rounding to 1e-9
-    # points puts it back, so that an interval ending at 0 includes 0 (``verdict``).
     low, high = np.round(np.percentile(boot, [2.5, 97.5]), 9)
     return {
         "seeds": seeds,
-        "per_seed": [round(float(d), 6) for d in per_seed],
-        "mean": float(per_seed.mean()),
+        "per_seed": [float(d) for d in per_seed],
+        "mean": float(np.round(per_seed.mean(), 9)),
         "ci": (float(low), float(high)),
     }
 

@@ -45,6 +45,10 @@ def test_an_interval_that_ends_at_zero_includes_it():
     result = paired_difference(ours, theirs)
     assert result["ci"][0] == 0.0 and verdict(result) == "cannot be told apart at this scale"
     assert format_points(result["ci"][0]) == "0.0"
+    # per-seed differences that cancel have a mean of exactly 0 (float arithmetic alone gives 5.6e-15)
+    cancelling = paired_difference({0: (80.0, 50), 1: (68.0, 50)}, {0: (78.0, 50), 1: (70.0, 50)})
+    assert cancelling["per_seed"] == [2.0, -2.0] and cancelling["mean"] == 0.0
+    assert format_points(cancelling["mean"]) == "0.0"
 
 
 def test_more_episodes_and_more_seeds_narrow_the_interval():
