@@ -71,6 +71,26 @@ def format_points(value: float) -> str:
     return text if float(text) != 0 else f"{value:+.2g}"
 
 
+def format_per_seed(differences: list[float]) -> str:
+    """Per-seed differences as the tables print them: signed whole points (over 50 episodes a seed's
+    difference is a multiple of 2), in seed order.
+
+    >>> format_per_seed([10.0, 0.0, -2.0])
+    '+10 / +0 / -2'
+    """
+    return " / ".join(f"{d:+.0f}" for d in differences)
+
+
+def format_interval(ci: tuple[float, float]) -> str:
+    """A 95% interval as the tables print it (each end by ``format_points``).
+
+    >>> format_interval((-6.4, 0.0))
+    '-6.4 to 0.0'
+    """
+    low, high = ci
+    return f"{format_points(low)} to {format_points(high)}"
+
+
 def verdict(result: dict, claimed: float | None = None) -> str:
     """The pre-registered words for a difference the paper expects positive: it **holds** when the
     interval excludes 0 above, **fails** when it excludes 0 below, and **cannot be told apart at this

@@ -28,7 +28,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from benchmarks.bootstrap import format_points, paired_difference, verdict
+from benchmarks.bootstrap import format_interval, format_per_seed, format_points, paired_difference, verdict
 
 SHIFTED = ("color", "distractor", "occlusion")
 ALL_SHIFTS = ("none", *SHIFTED)
@@ -119,12 +119,12 @@ def markdown(rows: list[dict]) -> str:
         "|---|---|---|---|---:|---|---:|---|---|",
     ]
     for row in rows:
-        claim, (low, high) = row["claim"], row["ci"]
+        claim = row["claim"]
         headline = " (pre-registered)" if row["shift"] in claim.registered else ""
         lines.append(
             f"| {claim.text} | {claim.placement} | {row['shift']}{headline} | {claim.policy} − {claim.baseline} "
-            f"| {len(row['seeds'])} | {' / '.join(f'{d:+.0f}' for d in row['per_seed'])} "
-            f"| {format_points(row['mean'])} | {format_points(low)} to {format_points(high)} | {row['verdict']} |"
+            f"| {len(row['seeds'])} | {format_per_seed(row['per_seed'])} "
+            f"| {format_points(row['mean'])} | {format_interval(row['ci'])} | {row['verdict']} |"
         )
     return "\n".join(lines)
 

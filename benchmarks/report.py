@@ -17,7 +17,7 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
-from benchmarks.bootstrap import format_points, paired_difference
+from benchmarks.bootstrap import format_interval, format_per_seed, format_points, paired_difference
 from benchmarks.runner import LABELS, root_lock
 from lerobot_fdp.envs.specs import SHIFTS
 
@@ -89,11 +89,10 @@ def paired_table(comparisons: dict[tuple, dict]) -> str:
         "|---|---:|---|---|---|---|---|---:|---|",
     ]
     for (task, demos, method, priority, shift), result in comparisons.items():
-        low, high = result["ci"]
         lines.append(
             f"| {task} | {demos} | {LABELS.get(method, method)} | {priority or '-'} | {shift} "
-            f"| {LABELS[baseline_of(method)]} | {' / '.join(f'{d:+.0f}' for d in result['per_seed'])} "
-            f"| {format_points(result['mean'])} | {format_points(low)} to {format_points(high)} |"
+            f"| {LABELS[baseline_of(method)]} | {format_per_seed(result['per_seed'])} "
+            f"| {format_points(result['mean'])} | {format_interval(result['ci'])} |"
         )
     return "\n".join(lines)
 

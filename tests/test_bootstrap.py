@@ -84,3 +84,12 @@ def test_report_pairs_each_method_with_dp_dit_and_adapted_ones_with_adapted_dp_d
     table = paired_table(comparisons)
     assert "| push-v3 (narrow) | 25 | FDP blockwise | prop>vision | none | DP-DiT | +30 / +10 | +20.0 |" in table
     assert "DP-DiT, fine-tuned to the shift | +20 | +20.0 |" in table
+
+
+def test_the_module_examples_print_what_they_say():
+    import doctest
+
+    import benchmarks.bootstrap
+
+    failed, attempted = doctest.testmod(benchmarks.bootstrap)
+    assert attempted >= 5 and failed == 0
