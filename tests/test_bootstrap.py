@@ -1,7 +1,10 @@
 """Paired differences against DP-DiT with the hierarchical bootstrap interval, and the report's table of them."""
 
+import doctest
+
 import pytest
 
+import benchmarks.bootstrap
 from benchmarks.bootstrap import format_points, paired_difference, verdict
 from benchmarks.report import paired, paired_table
 
@@ -87,9 +90,5 @@ def test_report_pairs_each_method_with_dp_dit_and_adapted_ones_with_adapted_dp_d
 
 
 def test_the_module_examples_print_what_they_say():
-    import doctest
-
-    import benchmarks.bootstrap
-
     failed, attempted = doctest.testmod(benchmarks.bootstrap)
     assert attempted >= 5 and failed == 0
