@@ -1,24 +1,29 @@
-"""E1's claims, one verdict each, from the two placement roots' ``results.json``.
+"""The pre-registered claims, one verdict each, from the evidence roots' ``results.json``.
 
-The pre-registration (BENCHMARKS.md, "Pre-registration") names what E1 tests and how a claim is
+The pre-registration (BENCHMARKS.md, "Pre-registration") names what E1 and E2 test and how a claim is
 judged: per training seed, the difference in success points between two policies tested on the same
 50 episodes; a hierarchical bootstrap 95% interval (``benchmarks.bootstrap.paired_difference``); a
 claim **holds** when the interval excludes 0 in the paper's direction, **fails** when it excludes 0
 the other way, and **cannot be told apart at this scale** otherwise, the paper's size of gap (where
 it gives one) then said to be inside, above or below the interval.
 
-The paper's claims (its robustness experiment, and its block-pick S/M/L placement-range table):
+The paper's claims (its robustness experiment, its block-pick S/M/L placement-range table, and its
+low-data results):
 
 - ``prop>vision`` beats DP-DiT under visual shifts by more than 40 points (the paper: colour and
   clutter; the pre-registered headline: occlusion on the narrow range);
 - adapted with 5 demos by its residual alone, FDP ends ahead of DP-DiT fine-tuned on the same demos
   (the pre-registered form; the paper reports FDP gaining 15 points from adaptation, DP-DiT 10);
-- a small placement range favours ``prop>vision``, a large one ``vision>prop``.
+- a small placement range favours ``prop>vision``, a large one ``vision>prop``;
+- trained to a plateau on 10 low-dimensional demonstrations, FDP beats DP-DiT by about 15 points (E2;
+  no order was pre-registered, so both are shown).
 
-Every shift of every comparison is printed, whether or not it was the pre-registered headline::
+Every shift of every comparison is printed, whether or not it was the pre-registered headline; a
+claim is judged on the roots given (E1: ``--narrow`` and ``--wide``; E2: ``--lowdim``)::
 
     python -m benchmarks.claims --narrow benchmarks/results/push-v3-vision-narrow \\
         --wide benchmarks/results/push-v3-vision-wide
+    python -m benchmarks.claims --lowdim benchmarks/results/push-v3-lowdim-plateau
 """
 
 from __future__ import annotations
@@ -83,6 +88,16 @@ E1_CLAIMS = (
     Claim("a wide range favours vision>prop", "wide", VISION_FIRST_ADAPTED, PROP_FIRST_ADAPTED, SHIFTED),
 )
 
+# E2, low-dimensional push-v3 at its default placement; pre-registered: FDP minus DP-DiT (+15), no order named
+E2_CLAIMS = tuple(
+    Claim("at low data FDP beats DP-DiT by 15 points", "default", Policy("fdp_blockwise", priority), DP_DIT,
+          ("none",), paper=15, registered=("none",))
+    for priority in ("env-state>prop", "prop>env-state")
+)
+
+# each root flag and the placement its rows (and its claims) have
+ROOTS = {"narrow": "narrow", "wide": "wide", "lowdim": "default"}
+
 
 def per_seed(results: list[dict], policy: Policy, shift: str) -> dict[int, tuple[float, int]]:
     """(success %, episodes) per training seed; a seed with two rows (another task or number of
@@ -93,7 +108,7 @@ def per_seed(results: list[dict], policy: Policy, shift: str) -> dict[int, tuple
             if row["seed"] in cells:
                 raise ValueError(
                     f"{policy} on {shift!r} has two rows for seed {row['seed']} (task {row['task']!r}, "
-                    f"{row['demos']} demos and another); E1's claims expect one task and one demo count a root"
+                    f"{row['demos']} demos and another); a claim expects one task and one demo count a root"
                 )
             cells[row["seed"]] = (row["success"], row["episodes"])
     return cells
@@ -131,19 +146,23 @@ def markdown(rows: list[dict]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--narrow", type=Path, required=True, help="the narrow-placement root (its results.json)")
-    parser.add_argument("--wide", type=Path, required=True, help="the wide-placement root (its results.json)")
+    parser.add_argument("--narrow", type=Path, help="E1's narrow-placement root (its results.json)")
+    parser.add_argument("--wide", type=Path, help="E1's wide-placement root (its results.json)")
+    parser.add_argument("--lowdim", type=Path, help="E2's root, low-dimensional at the default placement")
     parser.add_argument("--output", type=Path, help="also write the table here (markdown)")
     args = parser.parse_args()
+    given = {flag: getattr(args, flag) for flag in ROOTS if getattr(args, flag) is not None}
+    if not given:
+        parser.error("give at least one root: --narrow and --wide (E1), --lowdim (E2)")
     results = {}
-    for placement, root in (("narrow", args.narrow), ("wide", args.wide)):
-        path = root / "results.json"
+    for flag, root in given.items():
+        path, placement = root / "results.json", ROOTS[flag]
         if not path.is_file():
-            parser.error(f"--{placement}: {path} does not exist (expected an evidence root with its results.json)")
+            parser.error(f"--{flag}: {path} does not exist (expected an evidence root with its results.json)")
         results[placement] = [row for row in json.loads(path.read_text()) if row.get("placement") == placement]
         if not results[placement]:
-            parser.error(f"--{placement}: {path} has no row with placement={placement!r}")
-    table = markdown(evaluate(E1_CLAIMS, results))
+            parser.error(f"--{flag}: {path} has no row with placement={placement!r}")
+    table = markdown(evaluate((*E1_CLAIMS, *E2_CLAIMS), results))
     print(table)
     if args.output:
         args.output.write_text(table + "\n")

@@ -1,4 +1,4 @@
-"""E1's claims table: every shift of every comparison, the pre-registered words, the CLI's checks."""
+"""The claims table (E1, E2): every shift of every comparison, the pre-registered words, the CLI's checks."""
 
 import json
 import subprocess
@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from benchmarks.claims import DP_DIT, E1_CLAIMS, PROP_FIRST, VISION_FIRST, Claim, evaluate, markdown
+from benchmarks.claims import DP_DIT, E1_CLAIMS, E2_CLAIMS, PROP_FIRST, VISION_FIRST, Claim, evaluate, markdown
 
 
 def row(placement, seed, method, priority, shift, success, episodes=50):
@@ -82,3 +82,25 @@ def test_a_root_with_two_rows_for_one_seed_is_an_error_not_a_silent_choice():
     results = {"narrow": [*twice, row("narrow", 0, "fdp_blockwise", "prop>vision", "occlusion", 50.0)]}
     with pytest.raises(ValueError, match="DP-DiT on 'occlusion' has two rows for seed 0"):
         evaluate(E1_CLAIMS, results)
+
+
+def test_e2_judges_both_orders_against_dp_dit_on_the_lowdim_root_alone(tmp_path):
+    lowdim = tmp_path / "lowdim"
+    lowdim.mkdir()
+    rows = [{**row("default", s, m, pr, "none", success), "demos": 10}
+            for s in range(3) for m, pr, success in (("dp_dit", "", 60.0 + 2 * s),
+                                                     ("fdp_blockwise", "env-state>prop", 80.0 + 2 * s),
+                                                     ("fdp_blockwise", "prop>env-state", 60.0 + 2 * s))]
+    (lowdim / "results.json").write_text(json.dumps(rows))
+    done = subprocess.run([sys.executable, "-m", "benchmarks.claims", "--lowdim", str(lowdim)],
+                          capture_output=True, text=True, check=True)
+    lines = [line for line in done.stdout.splitlines() if "15 points" in line]
+    assert len(lines) == len(E2_CLAIMS) == 2 and all("| default | none (pre-registered) |" in line for line in lines)
+    first, second = lines
+    assert "FDP `env-state>prop` − DP-DiT | 3 | +20 / +20 / +20 | +20.0 |" in first
+    assert first.endswith("| +10.0 to +30.0 | holds; the paper's +15 is inside the interval |")
+    assert "FDP `prop>env-state` − DP-DiT | 3 | +0 / +0 / +0 | 0.0 | -10.7 to +10.7 |" in second
+    assert second.endswith("| cannot be told apart at this scale; the paper's +15 is above the interval |")
+    assert "vision" not in done.stdout.split("\n", 2)[2]  # no E1 claim without E1's roots
+    nothing = subprocess.run([sys.executable, "-m", "benchmarks.claims"], capture_output=True, text=True)
+    assert nothing.returncode == 2 and "give at least one root: --narrow and --wide (E1), --lowdim (E2)" in nothing.stderr
