@@ -15,9 +15,8 @@ Two halves in one file:
   cuts the command stream for ``--cut-ms`` (commands are dropped before the server's communication
   accounting, as if the network lost them): with ``--enforce-comm-constraints`` the server then aborts
   the motion with ``communication_constraints_violation``, as the real FCI does. ``--tolerate NAME,...``
-  stops the named motion-limit classes from aborting, in received commands and in the ones the server
-  extrapolates for missed cycles alike: each is logged to ``events.jsonl`` as ``violation_tolerated``
-  instead (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
+  stops the named motion-limit classes from aborting: each is logged to ``events.jsonl`` as
+  ``violation_tolerated`` instead (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
 """
 
 from __future__ import annotations
@@ -323,28 +322,15 @@ def _install_hooks(recorder: _Recorder, cut_s: float, tolerate: frozenset[str] =
     from franka_sim.limits.checker import MotionLimitChecker
 
     check = MotionLimitChecker._check_public_locked
-    extrapolate = MotionLimitChecker.extrapolate
-
-    def tolerated(violation) -> bool:
-        if violation is not None and not violation.fatal and violation.error_name in tolerate:
-            recorder.event("violation_tolerated", reason=violation.describe())
-            return True
-        return False
 
     def check_hook(self, command, joint_positions):
         violation = check(self, command, joint_positions)
-        return None if tolerated(violation) else violation  # None: recorded, applied, no abort
-
-    def extrapolate_hook(self, message_id):
-        # The substitute the server builds for a cycle the client missed (a late command on a starved
-        # machine) is judged apart from the received ones: tolerate the same classes there too.
-        substitute = extrapolate(self, message_id)
-        if substitute is not None and tolerated(substitute[1]):
-            return substitute[0], None
-        return substitute
+        if violation is not None and not violation.fatal and violation.error_name in tolerate:
+            recorder.event("violation_tolerated", reason=violation.describe())
+            return None  # as if the command were clean: recorded, applied, no abort
+        return violation
 
     MotionLimitChecker._check_public_locked = check_hook
-    MotionLimitChecker.extrapolate = extrapolate_hook
 
     cut = {"until": 0.0}
 
