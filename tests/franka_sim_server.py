@@ -15,8 +15,11 @@ Two halves in one file:
   cuts the command stream for ``--cut-ms`` (commands are dropped before the server's communication
   accounting, as if the network lost them): with ``--enforce-comm-constraints`` the server then aborts
   the motion with ``communication_constraints_violation``, as the real FCI does. ``--tolerate NAME,...``
-  stops the named motion-limit classes from aborting: each is logged to ``events.jsonl`` as
-  ``violation_tolerated`` instead (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
+  stops the named motion-limit classes from aborting, as franka-sim's ``--enforce-motion-limits`` off does
+  for every class: in received commands and in the ones the server extrapolates for missed cycles alike,
+  and a tolerated command is still recorded as flagged, so the next gap is extrapolated from the last clean
+  command rather than from its derivatives. Each is logged to ``events.jsonl`` as ``violation_tolerated``
+  (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
 """
 
 from __future__ import annotations
@@ -322,15 +325,40 @@ def _install_hooks(recorder: _Recorder, cut_s: float, tolerate: frozenset[str] =
     from franka_sim.limits.checker import MotionLimitChecker
 
     check = MotionLimitChecker._check_public_locked
+    record = MotionLimitChecker._record_locked
+    extrapolate = MotionLimitChecker.extrapolate
+
+    def tolerated(violation) -> bool:
+        if violation is not None and not violation.fatal and violation.error_name in tolerate:
+            recorder.event("violation_tolerated", reason=violation.describe())
+            return True
+        return False
 
     def check_hook(self, command, joint_positions):
         violation = check(self, command, joint_positions)
-        if violation is not None and not violation.fatal and violation.error_name in tolerate:
-            recorder.event("violation_tolerated", reason=violation.describe())
-            return None  # as if the command were clean: recorded, applied, no abort
-        return violation
+        # The checker records right after checking, under the same lock: remember this verdict for it.
+        self.tolerated_id = int(command.get("message_id", 0)) if tolerated(violation) else None
+        return None if self.tolerated_id is not None else violation  # None: applied and recorded, no abort
+
+    def record_hook(self, command, *, clean=None):
+        # A tolerated command is recorded as the flagged one it is (franka-sim's own rule with enforcement
+        # off): were it recorded as clean, its kinked derivatives would seed the next gap's extrapolation,
+        # which integrates them for every missed cycle (seen: joint 4 run backwards to -2.8 rad/s).
+        if getattr(self, "tolerated_id", None) == int(command.get("message_id", 0)):
+            clean = False
+        return record(self, command, clean=clean)
+
+    def extrapolate_hook(self, message_id):
+        # The substitute for a cycle the client missed (a late command on a starved machine) is judged
+        # apart from the received commands: tolerate the same classes there.
+        substitute = extrapolate(self, message_id)
+        if substitute is not None and tolerated(substitute[1]):
+            return substitute[0], None
+        return substitute
 
     MotionLimitChecker._check_public_locked = check_hook
+    MotionLimitChecker._record_locked = record_hook
+    MotionLimitChecker.extrapolate = extrapolate_hook
 
     cut = {"until": 0.0}
 
