@@ -336,17 +336,15 @@ def _install_hooks(recorder: _Recorder, cut_s: float, tolerate: frozenset[str] =
 
     def check_hook(self, command, joint_positions):
         violation = check(self, command, joint_positions)
-        # The checker records right after checking, under the same lock: remember this verdict for it.
-        self.tolerated_id = int(command.get("message_id", 0)) if tolerated(violation) else None
-        return None if self.tolerated_id is not None else violation  # None: applied and recorded, no abort
+        return None if tolerated(violation) else violation  # None: applied and recorded, no abort
 
     def record_hook(self, command, *, clean=None):
         # A tolerated command is recorded as the flagged one it is (franka-sim's own rule with enforcement
         # off): were it recorded as clean, its kinked derivatives would seed the next gap's extrapolation,
-        # which integrates them for every missed cycle (seen: joint 4 run backwards to -2.8 rad/s).
-        if getattr(self, "tolerated_id", None) == int(command.get("message_id", 0)):
-            clean = False
-        return record(self, command, clean=clean)
+        # which integrates them for every missed cycle (seen: joint 4 run backwards to -2.8 rad/s). The
+        # caller's "clean" reflects check_hook's None; ``clean=None`` takes the checker's own verdict on
+        # this message id, which it noted while checking.
+        return record(self, command, clean=None if clean else clean)
 
     def extrapolate_hook(self, message_id):
         # The substitute for a cycle the client missed (a late command on a starved machine) is judged
