@@ -18,8 +18,9 @@ Two halves in one file:
   stops the named motion-limit classes from aborting, as franka-sim's ``--enforce-motion-limits`` off does
   for every class: in received commands and in the ones the server extrapolates for missed cycles alike,
   and a tolerated command is still recorded as flagged, so the next gap is extrapolated from the last clean
-  command rather than from its derivatives. Each is logged to ``events.jsonl`` as ``violation_tolerated``
-  (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
+  command rather than from its derivatives, and the robot state echoes the last clean ``dq_d`` / ``ddq_d``
+  (what franky plans each new waypoint from) rather than the kink. Each is logged to ``events.jsonl`` as
+  ``violation_tolerated`` (``FrankaSimProcess(tolerate=...)``, see ``TIMING_ARTIFACTS``).
 """
 
 from __future__ import annotations
@@ -322,11 +323,12 @@ def _install_hooks(recorder: _Recorder, cut_s: float, tolerate: frozenset[str] =
     from franka_sim.franka_sim_server import FrankaSimServer
     from franka_sim.gripper.protocol import MoveRequest
     from franka_sim.gripper.server import FrankaGripperServer
-    from franka_sim.limits.checker import MotionLimitChecker
+    from franka_sim.limits.checker import ControlMode, MotionLimitChecker
 
     check = MotionLimitChecker._check_public_locked
     record = MotionLimitChecker._record_locked
     extrapolate = MotionLimitChecker.extrapolate
+    applied_derivatives = MotionLimitChecker.applied_derivatives
 
     def tolerated(violation) -> bool:
         if violation is not None and not violation.fatal and violation.error_name in tolerate:
@@ -354,9 +356,21 @@ def _install_hooks(recorder: _Recorder, cut_s: float, tolerate: frozenset[str] =
             return substitute[0], None
         return substitute
 
+    def derivatives_hook(self):
+        # What the robot state echoes as dq_d / ddq_d, and what franky seeds each new waypoint's Ruckig
+        # plan from. After a tolerated command that is the last clean derivatives, as for a lost command:
+        # echoing the kink (seen: +1180 rad/s^2 after a 6-cycle stall) had franky plan from it and command
+        # joint 4 away from its target at -180 rad/s^2 until the velocity limit aborted the motion.
+        with self._lock:
+            if self._active and self._mode is ControlMode.POSITION and self._freeze_from_clean \
+                    and self._clean_age is not None:
+                return list(self._joint.clean_first), list(self._joint.clean_second)
+        return applied_derivatives(self)
+
     MotionLimitChecker._check_public_locked = check_hook
     MotionLimitChecker._record_locked = record_hook
     MotionLimitChecker.extrapolate = extrapolate_hook
+    MotionLimitChecker.applied_derivatives = derivatives_hook
 
     cut = {"until": 0.0}
 

@@ -397,6 +397,53 @@ ENVELOPE_VIOLATIONS = {"joint_motion_generator_velocity_limits_violation", "join
                        "joint_motion_generator_position_limits_violation"}
 
 
+# Inside franka-sim's venv: joint 4 ramps to 5 mm/s, one command steps 0.5 mm back (what a stalled client
+# loop sends), then the ramp goes on. Prints what the robot state would echo as dq_d / ddq_d after each.
+ECHO_PROBE = textwrap.dedent('''
+    import json, sys
+    sys.path.insert(0, sys.argv[1])
+    import franka_sim_server as wrapper
+    from franka_sim.limits.checker import ControlMode, MotionLimitChecker
+    if sys.argv[2] == "tolerate":
+        wrapper._install_hooks(type("Quiet", (), {"event": lambda *a, **k: None})(), 0.2,
+                               frozenset(wrapper.TIMING_ARTIFACTS))
+    checker = MotionLimitChecker(enforce=False)
+    q0 = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+    checker.start_motion(ControlMode.POSITION, {"q": q0, "q_d": q0, "dq_d": [0.0] * 7, "ddq_d": [0.0] * 7,
+                                                "dq": [0.0] * 7}, motion_id=1)
+    position, velocity, echoes = q0[3], 0.0, []
+    for i in range(1, 12):
+        velocity = min(velocity + 0.001, 0.005)
+        position += velocity * 0.001
+        q = list(q0)
+        q[3] = position - (0.0005 if i == 8 else 0.0)
+        checker.absorb_command({"message_id": i, "q_c": q, "motion_generation_finished": False,
+                                "torque_command_finished": False}, q0, fresh=True, enforce=False)
+        dq_d, ddq_d = checker.applied_derivatives()
+        echoes.append([dq_d[3], ddq_d[3]])
+    print(json.dumps(echoes))
+''')
+
+
+def test_a_tolerated_timing_artifact_is_echoed_as_the_last_clean_derivatives():
+    """franky seeds each new waypoint's plan from the echoed dq_d / ddq_d: a tolerated kink must not reach it.
+
+    Unhooked (enforcement off) the one backward step echoes -0.495 rad/s and -500 / +1000 rad/s^2; a plan
+    seeded from that ran joint 4 away from its target until the velocity limit aborted the motion.
+    """
+    python = ensure_server_venv() / "bin" / "python"
+
+    def echoes(mode):
+        out = subprocess.run([str(python), "-c", ECHO_PROBE, str(Path(__file__).parent), mode],
+                             capture_output=True, text=True, timeout=120, check=True)
+        return np.array(json.loads(out.stdout.strip().splitlines()[-1]))
+
+    raw, tolerated = echoes("raw"), echoes("tolerate")
+    np.testing.assert_allclose(raw[:7], tolerated[:7])  # identical until the kink
+    assert raw[7, 0] < -0.4 and abs(raw[7, 1]) > 400 and abs(raw[8, 1]) > 900  # the kink, echoed
+    np.testing.assert_allclose(tolerated[7:], [[0.005, 0.0]] * 4, atol=1e-9)  # the clean ramp, echoed
+
+
 def test_target_rejected_by_robot_ends_episode(policy, start_server, tmp_path):
     """Joint 4 walked towards its upper limit in guard-accepted steps: the robot's own motion limits abort.
 
