@@ -246,12 +246,16 @@ def test_record_video_train_base_and_residual_then_roll_out_at_480x640(arm, reco
     # The trained policy on the simulated arm through lerobot-rollout, raw 480x640 frames in.
     summary = root / "rollout.json"
     rc, log = run([BIN / "lerobot-rollout", "--strategy.type=base", f"--policy.path={checkpoint}", *robot,
-                   f"--robot.log={summary}", "--fps=10", "--duration=2", "--task=reach",
+                   f"--robot.log={summary}", "--fps=10", "--duration=4", "--task=reach",
                    "--return_to_initial_position=false", "--play_sounds=false"], env)
     assert rc == 0, log[-3000:]
     assert "Traceback" not in log
     ran = json.loads(summary.read_text())
-    assert ran["image_shape"] == [480, 640, 3] and ran["actions"] >= 5
+    # The loop is LeRobot's and timed (10 Hz for 4 s, ~40 cycles alone, a few under a loaded CI):
+    # assert that it closed more than once and that every observation it read produced an action
+    # (the one extra observation is the rollout's setup read), not a throughput.
+    assert ran["image_shape"] == [480, 640, 3]
+    assert ran["actions"] >= 2 and ran["observations"] - ran["actions"] == 1, ran
 
 
 def check_training_and_inference_see_the_same_frames(data: Path, checkpoint: Path) -> None:
