@@ -88,6 +88,38 @@ def test_the_validation_loss_does_not_depend_on_batching_padding_or_rounds():
     assert losses.last == pytest.approx(7.0 / 3)
 
 
+HOLD_SCRIPT = """
+import sys
+import torch
+import torch.distributed as dist
+from conftest import random_batch, tiny_config
+from lerobot_fdp.policy import process_group
+from lerobot_fdp.policy.modeling_fdp import FDPPolicy
+
+policy = FDPPolicy(tiny_config(priority="prop>vision,env-state")).train()
+policy.forward(random_batch())
+assert process_group._HELD == [], "held a process group that does not exist"
+dist.init_process_group("gloo", init_method="file://" + sys.argv[1], rank=0, world_size=1)
+world = dist.group.WORLD
+model = torch.nn.parallel.DistributedDataParallel(policy)
+model(random_batch())[0].backward()
+dist.destroy_process_group()  # as accelerate's end_training does, then train() returns:
+del model  # the Reducer's reference goes; the group must not be destroyed with it
+assert len(process_group._HELD) == 1 and process_group._HELD[0] is world, process_group._HELD
+print("held until exit", flush=True)
+"""
+
+
+def test_a_training_step_holds_the_process_group_so_that_the_reducer_does_not_destroy_it(tmp_path):
+    """The workaround for the gloo deadlock at the end of a multi-process run (``process_group.py``):
+    the first training step holds the default group, so the DDP Reducer freed when ``train()``
+    returns does not destroy it; the exit handler releases it and the process ends."""
+    env = {**ENV, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    result = subprocess.run([sys.executable, "-c", HOLD_SCRIPT, str(tmp_path / "store")], capture_output=True,
+                            text=True, env=env, timeout=120)
+    assert result.returncode == 0 and "held until exit" in result.stdout, result.stderr[-3000:]
+
+
 def train(dataset, output_dir, processes: int, *flags):
     runner = [str(BIN / "lerobot-train")]
     if processes > 1:

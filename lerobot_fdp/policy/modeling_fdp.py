@@ -37,6 +37,7 @@ from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix, chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.input_health import InputMonitor
 from lerobot_fdp.policy.model_card import build_model_card
+from lerobot_fdp.policy.process_group import hold_default_process_group
 from lerobot_fdp.policy.validation import (
     ValidationLoss,
     frame_keys,
@@ -173,6 +174,7 @@ class FDPPolicy(PreTrainedPolicy):
             keys = None
         uniforms = None
         if self.training:
+            hold_default_process_group()  # so that a multi-process run ends (see process_group.py)
             step_generator = None if keys is None else keyed_generator(self._draw_seed, self._train_steps, 0)
             observations = self._observations(batch, crop_generator=step_generator)
             _check_finite({ACTION: actions})
