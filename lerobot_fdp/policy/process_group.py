@@ -4,7 +4,7 @@ At the end of ``torchrun ... lerobot-train`` on gloo (CPU), accelerate's ``end_t
 default process group, and the last reference to it is then the one DDP's ``Reducer`` holds. When
 ``train()`` returns, the Reducer is freed with the GIL held, so the group's gloo destructor joins its
 worker threads while holding the GIL; a worker still releasing the work of the last barrier needs
-the GIL to drop that work's tensors, and both wait forever (torch 2.11: one two-process run in ~13
+the GIL to drop that work's tensors, and both wait forever (torch 2.11: one two-process run in 14
 hung after "End of training", every checkpoint written; py-spy shows ``~ProcessGroupGloo`` in
 ``~Reducer`` on the main thread and ``~AsyncBarrierWork`` waiting for the GIL on a gloo thread).
 
