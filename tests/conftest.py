@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import subprocess
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
+import psutil
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -74,6 +76,28 @@ def write_dataset(root, episodes: int = 4, frames: int = 24, seed: int = 0, imag
         dataset.save_episode()
     dataset.finalize()
     return root
+
+
+def run_process_tree(command: list[str], timeout: float, **popen_kwargs) -> subprocess.CompletedProcess:
+    """``subprocess.run(command, capture_output=True, text=True, timeout=timeout)``, except that a timeout
+    kills every process the command started, not only the command: torchrun starts its workers in
+    sessions of their own, so killing torchrun alone leaves a hung rank running after the test."""
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          **popen_kwargs) as proc:
+        try:
+            stdout, stderr = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            root = psutil.Process(proc.pid)
+            tree = [*root.children(recursive=True), root]  # listed before any dies and is re-parented
+            for process in tree:
+                try:
+                    process.kill()
+                except psutil.NoSuchProcess:
+                    pass
+            psutil.wait_procs(tree, timeout=10)
+            proc.communicate()
+            raise
+    return subprocess.CompletedProcess(command, proc.returncode, stdout, stderr)
 
 
 @pytest.fixture(scope="session")

@@ -11,9 +11,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import psutil
 import pytest
 import torch
-from conftest import TINY_FLAGS, random_batch, tiny_config
+from conftest import TINY_FLAGS, random_batch, run_process_tree, tiny_config
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets.factory import make_train_eval_datasets
 from lerobot.policies.factory import make_pre_post_processors
@@ -120,6 +121,31 @@ def test_a_training_step_holds_the_process_group_so_that_the_reducer_does_not_de
     assert result.returncode == 0 and "held until exit" in result.stdout, result.stderr[-3000:]
 
 
+HUNG_LAUNCHER = """
+import subprocess, sys, time
+# As torchrun does: a worker in a session of its own; then both hang.
+worker = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"], start_new_session=True)
+open(sys.argv[1], "w").write(str(worker.pid))
+time.sleep(600)
+"""
+
+
+def test_a_timed_out_launcher_leaves_no_worker_running(tmp_path):
+    """The runner of the torchrun tests below: on a timeout it kills the launcher's workers too (killing
+    only the launcher, as ``subprocess.run`` does, left a hung rank running after CI)."""
+    pid_file = tmp_path / "worker.pid"
+    with pytest.raises(subprocess.TimeoutExpired):
+        run_process_tree([sys.executable, "-c", HUNG_LAUNCHER, str(pid_file)], timeout=5)
+    worker = int(pid_file.read_text())
+    try:
+        status = psutil.Process(worker).status()
+    except psutil.NoSuchProcess:
+        status = psutil.STATUS_DEAD
+    if status not in (psutil.STATUS_ZOMBIE, psutil.STATUS_DEAD):
+        psutil.Process(worker).kill()  # nor does this test leave it behind when it fails
+    assert status in (psutil.STATUS_ZOMBIE, psutil.STATUS_DEAD), f"worker {worker} is {status} after the timeout"
+
+
 def train(dataset, output_dir, processes: int, *flags):
     runner = [str(BIN / "lerobot-train")]
     if processes > 1:
@@ -144,7 +170,7 @@ def train(dataset, output_dir, processes: int, *flags):
         f"--output_dir={output_dir}",
         *flags,
     ]
-    result = subprocess.run(command, capture_output=True, text=True, env=ENV, timeout=400)
+    result = run_process_tree(command, timeout=400, env=ENV)
     assert result.returncode == 0, result.stderr[-4000:]
     log = result.stdout + result.stderr
     assert f"Effective batch size: {GLOBAL_BATCH // processes} x {processes} = {GLOBAL_BATCH}" in log
