@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The main demo: record Door demos, train FDP and DP-DiT, evaluate with lerobot-eval (creates .venv on first use).
+# The main demo: record Metaworld push-v3 demos (narrow placement, one camera), train FDP prop>vision and
+# DP-DiT, evaluate with lerobot-eval on the default scene and under occlusion (creates .venv on first use).
 set -euo pipefail
 cd "$(dirname "$0")"
 python=$(bash scripts/ensure_venv.sh)

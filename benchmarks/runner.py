@@ -26,8 +26,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lerobot.envs.factory import make_env_config
+
 from lerobot_fdp.policy.priority import ALIASES
 from lerobot_fdp.search.runs import resume_command, stop_group
+from lerobot_fdp.search.success import check_reports_success
 
 BIN = Path(sys.executable).parent
 ENV = {
@@ -158,6 +161,7 @@ class Runner:
     _locks_guard: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _steps: set[subprocess.Popen] = field(default_factory=set, repr=False)  # the commands running now
     _stopped: threading.Event = field(default_factory=threading.Event, repr=False)
+    _reports_success: set[tuple[str, str]] = field(default_factory=set, repr=False)  # (env type, task) checked
 
     # --- steps ------------------------------------------------------------------------------
 
@@ -275,10 +279,22 @@ class Runner:
                   policy_flags: tuple[str, ...] = ()) -> dict:
         info = out / "eval_info.json"
         if not info.exists():
+            self._check_reports_success(task)
             self._run_eval(task, checkpoint, out, shift, episodes, seed, policy_flags)
         eval_info = json.loads(info.read_text())
         successes = [bool(s) for t in eval_info.get("per_task", []) for s in t["metrics"]["successes"]]
         return {**eval_info["overall"], "successes": successes}
+
+    def _check_reports_success(self, task: Task) -> None:
+        """Refuse an env whose step info lacks ``is_success``: LeRobot 0.6.1's lerobot-eval would count
+        every episode a success (``lerobot_fdp.search.success``). Checked once per env type and task."""
+        key = (task.env_type, task.name)
+        with self._locks_guard:
+            if key in self._reports_success:
+                return
+        check_reports_success(make_env_config(task.env_type, task=task.name), "the benchmark runner")
+        with self._locks_guard:
+            self._reports_success.add(key)
 
     def _run_eval(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int,
                   policy_flags: tuple[str, ...] = ()) -> None:

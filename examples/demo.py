@@ -11,6 +11,11 @@ it is learnable within the demo's budget on two CPU cores.
 
     ./demo.sh                                  # the defaults below (runtime: see the README)
     ./demo.sh --steps 200 --episodes 4         # a quick look at the pipeline
+    ./demo.sh --equal-updates                  # + DP-DiT at twice the steps: FDP's total updates
+
+At ``--steps`` per network FDP has had twice DP-DiT's updates (``--steps`` for the base, as many for
+the residual over it); ``--equal-updates`` adds a DP-DiT row trained for ``2 x --steps``, the same
+total.
 
 DP-DiT's and FDP's pipelines (training, then their evaluations) run side by side, one core each.
 Progress (recording, each training with its loss and the time left, each evaluation) is printed as
@@ -22,6 +27,7 @@ it goes; every command's full output is in the ``.log`` file beside its run fold
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -80,6 +86,8 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=200,
                         help="steps before an episode counts as failed (the expert needs ~60 on narrow push)")
     parser.add_argument("--shift", default="occlusion", choices=("color", "distractor", "occlusion", "blackout"))
+    parser.add_argument("--equal-updates", action="store_true",
+                        help="also train DP-DiT for 2 x --steps: as many updates as FDP's base and residual together")
     args = parser.parse_args()
 
     started = time.time()
@@ -87,6 +95,8 @@ def main() -> None:
                     warmup_steps=min(50, args.steps // 5), eval_episodes=args.episodes,
                     eval_batch=min(args.episodes, 20), num_workers=0)
     runner = Runner(args.root, budget, verbose=False, progress=ProgressPrinter())
+    twice = Runner(args.root, dataclasses.replace(budget, steps=2 * args.steps, warmup_steps=min(50, 2 * args.steps // 5)),
+                   verbose=False, progress=runner.progress)
     priority = "prop>vision"
     task = Task(args.env, args.task, cameras=args.camera, image_size=64, priorities=(priority,),
                 episode_length=args.episode_length, placement=args.placement)
@@ -105,7 +115,7 @@ def main() -> None:
     def evaluate(name: str, checkpoint: Path, shift: str) -> None:
         scene = "the default scene" if shift == "none" else f"the {shift} shift"
         phase(f"lerobot-eval: {name} on {scene}, {args.episodes} episodes")
-        overall = runner.evaluate(task, checkpoint, run_dir / "eval" / f"{name}-{shift}", shift)
+        overall = runner.evaluate(task, checkpoint, run_dir / "eval" / f"{name}-{shift}", shift)  # same seeds
         rows[name, shift] = f"{overall['pc_success']:.0f}%"
         phase(f"{name} on {scene}: {rows[name, shift]} success")
 
@@ -132,13 +142,21 @@ def main() -> None:
           f"(prop + vision jointly) and FDP {priority} (the proprioception base, then the vision residual over it)")
     runner.run_parallel(lambda unit: unit(), [(dp_dit,), (fdp,)], jobs=2)
     rows["fdp_base", args.shift] = f"{rows['fdp_base', 'none']} (reads no image)"
+    names = ["fdp_base", "dp_dit", "fdp_blockwise"]
+    if args.equal_updates:
+        phase(f"training DP-DiT for {2 * args.steps} steps: as many updates as FDP's base and residual together")
+        checkpoint = twice.train_method(task, data, run_dir / f"equal-updates-{2 * args.steps}", "dp_dit", priority)
+        runner.run_parallel(lambda shift: evaluate("dp_dit_2x", checkpoint, shift), [(s,) for s in shifts], jobs=2)
+        names.insert(2, "dp_dit_2x")
 
-    labels = {**LABELS, "fdp_base": "FDP base alone (prop only)", "fdp_blockwise": f"FDP blockwise ({priority})"}
+    labels = {**LABELS, "fdp_base": f"FDP base alone (prop only), {args.steps} updates",
+              "dp_dit": f"DP-DiT, {args.steps} updates", "dp_dit_2x": f"DP-DiT, {2 * args.steps} updates",
+              "fdp_blockwise": f"FDP blockwise ({priority}), {args.steps} base + {args.steps} residual updates"}
     print(f"\n{args.env} {args.task}, {args.placement} placement, {args.demos} demos, {args.steps} steps per network, "
           f"{args.episodes} lerobot-eval episodes of at most {args.episode_length} steps per cell "
           f"(env seeds from {budget.test_seed})")
     print(f"| policy | default scene | {args.shift} |\n|---|---:|---:|")
-    for name in ("fdp_base", "dp_dit", "fdp_blockwise"):
+    for name in names:
         print(f"| {labels[name]} | {rows[name, 'none']} | {rows[name, args.shift]} |")
     print(f"\nTotal wall time: {(time.time() - started) / 60:.1f} min; runs and logs under {args.root}/")
 

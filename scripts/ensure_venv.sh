@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create .venv (Python >= 3.12) and install the project with its test extras, when missing or when
-# pyproject.toml changed since the last install. Prints the venv's python path on stdout.
+# Create .venv (Python >= 3.12) and install the project with its test extras at the tested versions of
+# constraints.txt, when missing or when pyproject.toml or constraints.txt changed since the last install.
+# Prints the venv's python path on stdout.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -17,16 +18,16 @@ find_python() {
     return 1
 }
 
-stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
+stamp=.venv/.installed-$(cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
 if [ ! -x .venv/bin/python ]; then
     python=$(find_python)
     echo "Creating .venv with $python" >&2
     "$python" -m venv .venv
 fi
 if [ ! -f "$stamp" ]; then
-    echo "Installing lerobot_policy_fdp[test] into .venv (first run downloads torch, a few minutes)" >&2
+    echo "Installing lerobot_policy_fdp[test] (constraints.txt) into .venv (first run downloads torch, a few minutes)" >&2
     .venv/bin/python -m pip install -q --upgrade pip >&2
-    .venv/bin/python -m pip install -q -e ".[test]" >&2
+    .venv/bin/python -m pip install -q -e ".[test]" -c constraints.txt >&2
     rm -f .venv/.installed-*
     touch "$stamp"
 fi

@@ -198,3 +198,32 @@ def test_record_train_and_evaluate_with_lerobot_eval(tmp_path):
     assert evaluation.returncode == 0, evaluation.stderr[-3000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["pc_success"] <= 100.0
+
+
+def test_a_residual_trained_on_a_uniform_scene_acts_on_it_in_lerobot_eval(base_checkpoint, tiny_dataset, tmp_path):
+    """The tiny dataset's camera shows one colour per frame (its brightness follows the state): the
+    residual trained on it acts on such frames in lerobot-eval, and a black camera, never trained
+    on, still makes it act on the base alone."""
+    out = tmp_path / "fdp"
+    result = train(tiny_dataset, out, "--policy.priority=prop>vision,env-state", "--policy.phase=residual",
+                   f"--policy.base_path={base_checkpoint}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    env = {**ENV, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), ENV.get("PYTHONPATH", "")])}
+
+    def evaluate(*flags):
+        return subprocess.run(
+            [str(BIN / "lerobot-eval"), f"--policy.path={out / 'checkpoints' / 'last' / 'pretrained_model'}",
+             "--policy.device=cpu", "--env.discover_packages_path=uniform_scene_env",
+             "--env.type=fdp_test_uniform_scene", "--eval.n_episodes=2", "--eval.batch_size=2", *flags,
+             f"--output_dir={tmp_path / ('eval' + '-'.join(flags))}"],
+            capture_output=True, text=True, env=env, timeout=300,
+        )
+
+    uniform = evaluate()
+    assert uniform.returncode == 0, uniform.stderr[-3000:]
+    assert "failed (constant)" not in uniform.stderr and "FDP fallback total" not in uniform.stderr
+    black = evaluate("--env.black=true")
+    assert black.returncode == 0, black.stderr[-3000:]
+    totals = re.findall(r"FDP fallback total: (\d+) of (\d+) chunks acted on the base alone "
+                        r"\(observation\.images\.top: constant x(\d+)\)", black.stderr)
+    assert totals and totals[0][0] == totals[0][1] == totals[0][2] and int(totals[0][0]) >= 2, black.stderr[-2000:]

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from lerobot.datasets import LeRobotDataset
-from lerobot.datasets import io_utils
+from lerobot.datasets import LeRobotDataset, io_utils
 
 from lerobot_fdp.datasets import delta_query
 
@@ -92,22 +91,63 @@ def test_only_the_queried_frames_are_decoded(image_dataset, count_decodes):
     finally:
         delta_query.install()
     dataset = LeRobotDataset("local/delta_query", root=image_dataset, delta_timestamps=DELTA_TIMESTAMPS)
-    dataset[5]  # formats the numeric columns once
-    count_decodes[0] = 0
-    dataset[6]
-    assert count_decodes[0] == 2 * (1 + 2)
+    for index in (5, 6):
+        count_decodes[0] = 0
+        dataset[index]
+        assert count_decodes[0] == 2 * (1 + 2)
 
 
-def test_importing_the_package_installs_it_and_the_environment_switches_it_off(monkeypatch):
+def test_nothing_is_formatted_ahead_of_a_query(image_dataset, monkeypatch):
+    """No whole-column cache: a sample formats its own delta rows only (the cache formatted every row of
+    each numeric column on a reader's first query: 38-91 s and ~840 MB per process on 1M frames)."""
+    assert delta_query.install()
+    formatted = [0]
+    original = io_utils.hf_transform_to_torch
+
+    def counting(items_dict):
+        formatted[0] += len(next(iter(items_dict.values())))
+        return original(items_dict)
+
+    dataset = LeRobotDataset("local/delta_query", root=image_dataset, delta_timestamps=DELTA_TIMESTAMPS)
+    monkeypatch.setattr(dataset.reader.hf_dataset, "_format_kwargs", {"transform": counting})
+    dataset[5]
+    assert formatted[0] == 1 + 2 + 2 + 2 + 16  # the item's own row, then each delta key's rows
+
+
+def test_constructing_an_fdp_config_installs_it_and_the_environment_switches_it_off(monkeypatch):
     from lerobot.datasets.dataset_reader import DatasetReader
 
-    import lerobot_fdp  # noqa: F401
+    from lerobot_fdp.policy import FDPConfig
 
+    delta_query.uninstall()
+    FDPConfig(device="cpu")
     assert DatasetReader._query_hf_dataset is delta_query.query_hf_dataset
     monkeypatch.setenv(delta_query.ENV_SWITCH, "0")
     try:
         assert not delta_query.install()
         assert DatasetReader._query_hf_dataset is delta_query._lerobot_query_hf_dataset
+        FDPConfig(device="cpu")
+        assert DatasetReader._query_hf_dataset is delta_query._lerobot_query_hf_dataset
     finally:
         monkeypatch.delenv(delta_query.ENV_SWITCH)
+        assert delta_query.install()
+
+
+def test_another_lerobot_release_keeps_lerobots_method_and_says_so_once(monkeypatch, caplog):
+    import lerobot
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    from lerobot_fdp.datasets import lerobot_version
+
+    monkeypatch.setattr(lerobot, "__version__", "0.7.0")
+    monkeypatch.setattr(lerobot_version, "_warned", set())
+    try:
+        assert not delta_query.install() and not delta_query.install()
+        assert DatasetReader._query_hf_dataset is delta_query._lerobot_query_hf_dataset
+        warnings = [r.getMessage() for r in caplog.records if r.name == lerobot_version.__name__]
+        expected = ("lerobot_fdp.datasets.delta_query was written for LeRobot 0.6.1, this is LeRobot 0.7.0: "
+                    "leaving LeRobot's own methods in place.")
+        assert warnings == [expected]
+    finally:
+        monkeypatch.setattr(lerobot, "__version__", "0.6.1")
         assert delta_query.install()

@@ -8,7 +8,7 @@ from conftest import ACTION_DIM, IMAGE_SHAPE, random_batch, tiny_config
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
-from lerobot_fdp.policy.validation import validation_draws
+from lerobot_fdp.policy.draws import validation_draws
 
 OBS_KEYS = ("observation.state", "observation.environment_state", "observation.images.top")
 
@@ -82,7 +82,7 @@ def test_validation_scores_every_round_on_the_same_draws():
     assert first == second and all(torch.equal(a, b) for a, b in zip(first_losses, second_losses, strict=True))
     assert not torch.equal(first_losses[0], first_losses[1])  # batches get different draws
     assert policy.forward(batches[0])[0].item() != first_losses[0].item()  # training mode: random draws
-    noise, timesteps = validation_draws(batches[0]["action"], 96, batch_index=0)
+    noise, timesteps, _ = validation_draws(batches[0]["action"], 96, None, batch_index=0)
     assert noise.shape == batches[0]["action"].shape
     assert sorted((timesteps // 12).tolist()) == list(range(8))  # one timestep in each eighth of the schedule
 

@@ -4,6 +4,7 @@ import draccus
 import pytest
 from conftest import tiny_config
 from lerobot.configs.train import TrainPipelineConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_fdp.policy import FDPConfig
 from lerobot_fdp.policy.priority import parse_priority
@@ -117,3 +118,51 @@ def test_key_errors_wait_for_the_features(spec, fragment):
         config.validate_features()
     assert str(error.value).startswith(f"--policy.priority='{spec}'") and fragment in str(error.value)
     assert "observation.images.top" in str(error.value)
+
+
+def features(**types):
+    """Input features as lerobot-train hands them to FDP: key -> PolicyFeature of a LeRobot type."""
+    shapes = {FeatureType.VISUAL: (3, 96, 96), FeatureType.STATE: (2,), FeatureType.ENV: (4,)}
+    return {key.replace("__", "."): PolicyFeature(type=kind, shape=shapes[kind]) for key, kind in types.items()}
+
+
+PUSHT = features(observation__image=FeatureType.VISUAL, observation__state=FeatureType.STATE)
+
+
+def test_aliases_follow_lerobot_feature_types():
+    """PushT's singular ``observation.image`` is VISUAL, so ``vision`` takes it (issue 53: it failed on
+    the key prefix); a camera under any key, typed VISUAL, is vision; ENV is env-state."""
+    assert parse_priority("prop>vision", PUSHT).groups == (("observation.state",), ("observation.image",))
+    assert parse_priority("prop>vision", list(PUSHT)).groups == (("observation.state",), ("observation.image",))
+    odd = features(observation__state=FeatureType.STATE, observation__cam=FeatureType.VISUAL,
+                   observation__world=FeatureType.ENV, action=FeatureType.STATE)
+    odd["action"] = PolicyFeature(type=FeatureType.ACTION, shape=(2,))
+    priority = parse_priority("prop>env-state>vision", odd)
+    assert priority.groups == (("observation.state",), ("observation.world",), ("observation.cam",))
+    # No observation.state: prop is every STATE feature (tactile/pcd keys keep their key rules).
+    joints = features(observation__joints=FeatureType.STATE, observation__gripper=FeatureType.STATE,
+                      observation__tactile_left=FeatureType.STATE, observation__images__top=FeatureType.VISUAL)
+    assert parse_priority("prop>vision,tactile", joints).groups == (
+        ("observation.joints", "observation.gripper"), ("observation.images.top", "observation.tactile_left"))
+
+
+def test_errors_name_the_keys_with_their_types_and_the_rule():
+    with pytest.raises(ValueError) as error:
+        parse_priority("prop>env-state", PUSHT)
+    message = str(error.value)
+    assert "'env-state' matches no input feature" in message and "features of type ENV" in message
+    assert "Available keys: observation.image (VISUAL), observation.state (STATE)." in message
+    with pytest.raises(ValueError) as error:
+        parse_priority("prop>tactile", PUSHT)
+    assert "LeRobot has no type for tactile: 'tactile' is the keys starting with observation.tactile" in str(
+        error.value
+    )
+
+
+def test_pusht_layout_builds_prop_over_vision():
+    """The config of issue 53's report: PushT's features through FDPConfig.validate_features."""
+    config = tiny_config(priority="prop>vision", phase="cfg")
+    config.input_features = dict(PUSHT)
+    config.validate_features()
+    assert config.resolved_priority.groups == (("observation.state",), ("observation.image",))
+    assert list(config.image_features) == ["observation.image"]

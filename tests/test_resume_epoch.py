@@ -39,11 +39,17 @@ def lerobots_own():
     resume_epoch.install()
 
 
+@pytest.fixture
+def fdp_run():
+    """The methods an FDP run gets (an ``FDPConfig`` installs them)."""
+    assert resume_epoch.install()
+
+
 @pytest.mark.parametrize("resume_at", [3, 10, 14, 27])  # inside epoch 0, at the start of 1, inside 1 and 2
-def test_a_resumed_loader_continues_the_uninterrupted_order_across_epochs(resume_at):
+def test_a_resumed_loader_continues_the_uninterrupted_order_across_epochs(fdp_run, resume_at):
     uninterrupted = batches(40)
     assert [len(b) for b in uninterrupted[:10]] == [8] * 9 + [6]
-    assert len({tuple(sorted(sum(uninterrupted[e * 10:(e + 1) * 10], []))) for e in range(3)}) == 1  # each epoch: every frame once
+    assert len({tuple(sorted(i for batch in uninterrupted[e * 10:(e + 1) * 10] for i in batch)) for e in range(3)}) == 1  # each epoch: every frame once
     assert uninterrupted[:10] != uninterrupted[10:20]  # ...in its own order
     assert batches(40, resume_at) == uninterrupted[resume_at:]
 
@@ -56,16 +62,32 @@ def test_lerobots_own_methods_replay_epoch_0_after_a_resume_in_a_later_epoch(ler
     assert batches(30, 3) == uninterrupted[3:]  # a resume inside epoch 0 happens to be exact
 
 
-def test_importing_the_package_installs_it_and_the_environment_switches_it_off(monkeypatch):
-    import lerobot_fdp  # noqa: F401
+def test_constructing_an_fdp_config_installs_it_and_the_environment_switches_it_off(monkeypatch):
+    from lerobot_fdp.policy import FDPConfig
 
+    resume_epoch.uninstall()
+    FDPConfig(device="cpu")
     assert EpisodeAwareSampler.set_epoch is resume_epoch.set_epoch
     assert EpisodeAwareSampler.load_state_dict is resume_epoch.load_state_dict
     monkeypatch.setenv(resume_epoch.ENV_SWITCH, "0")
     try:
         assert not resume_epoch.install()
+        FDPConfig(device="cpu")
         assert EpisodeAwareSampler.set_epoch is resume_epoch._lerobot_set_epoch
         assert EpisodeAwareSampler.load_state_dict is resume_epoch._lerobot_load_state_dict
     finally:
         monkeypatch.delenv(resume_epoch.ENV_SWITCH)
+        assert resume_epoch.install()
+
+
+def test_another_lerobot_release_keeps_lerobots_methods(monkeypatch):
+    import lerobot
+
+    monkeypatch.setattr(lerobot, "__version__", "0.7.0")
+    try:
+        assert not resume_epoch.install()
+        assert EpisodeAwareSampler.set_epoch is resume_epoch._lerobot_set_epoch
+        assert EpisodeAwareSampler.load_state_dict is resume_epoch._lerobot_load_state_dict
+    finally:
+        monkeypatch.setattr(lerobot, "__version__", "0.6.1")
         assert resume_epoch.install()

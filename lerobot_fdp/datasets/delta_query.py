@@ -10,9 +10,14 @@ about 85% of a training step (huggingface/lerobot#4392 reports the same).
 
 :func:`install` replaces that one method. Each delta key is read from a one-column view of the same
 ``hf_dataset`` through the same transform, so every item is the one LeRobot builds, bit for bit
-(``tests/test_delta_query.py``); numeric keys are formatted once per reader and then indexed, image keys
-decode only the frames asked for. Installed when ``lerobot_fdp`` is imported (LeRobot's CLIs import it
-with the plugin); set ``LEROBOT_FDP_LEROBOT_DELTA_QUERY=0`` to keep LeRobot's own method.
+(``tests/test_delta_query.py``), and image keys decode only the frames asked for. Nothing is formatted
+ahead of a query: a whole-column cache of the numeric keys once cost 38-91 s and ~840 MB of start-up in
+every process and DataLoader worker on 1M frames (three keys), where the view reads a sample's 20 rows in
+0.3-1.4 ms, no slower than LeRobot's own query (1.9-6.1 ms; two runs of ``benchmarks/delta_query_cache.py``
+on a shared 2-core machine). Installed for runs that train an FDP policy (when an ``FDPConfig`` is
+constructed, which ``lerobot-train`` does before it builds the dataset), never by ``import lerobot_fdp``
+alone, and only on LeRobot 0.6.1 (:mod:`lerobot_fdp.datasets.lerobot_version`); set
+``LEROBOT_FDP_LEROBOT_DELTA_QUERY=0`` to keep LeRobot's own method. ``docs/lerobot-fixes.md``.
 """
 
 from __future__ import annotations
@@ -22,38 +27,33 @@ import os
 import torch
 from lerobot.datasets.dataset_reader import DatasetReader
 
+from lerobot_fdp.datasets.lerobot_version import fixes_apply
+
 ENV_SWITCH = "LEROBOT_FDP_LEROBOT_DELTA_QUERY"
 _lerobot_query_hf_dataset = DatasetReader._query_hf_dataset
 
 
 class _DeltaColumns:
-    """Per-key readers for one ``hf_dataset``: a stacked tensor for numeric keys, a 1-column view otherwise."""
+    """One-column views of one ``hf_dataset``, each keeping the dataset's transform."""
 
-    def __init__(self, hf_dataset, image_keys: set[str]):
+    def __init__(self, hf_dataset):
         self.hf_dataset = hf_dataset
-        self.image_keys = image_keys
-        self._columns: dict[str, object] = {}
+        self._views: dict[str, object] = {}
 
     def get(self, key: str, relative_indices: list[int]) -> torch.Tensor:
-        column = self._columns.get(key)
-        if column is None:
-            column = view = self.hf_dataset.select_columns([key])  # keeps the dataset's transform
-            if key not in self.image_keys:
-                try:
-                    column = torch.stack(view[:][key])  # (N, *shape)
-                except (TypeError, RuntimeError):  # not one tensor shape: index the view
-                    pass
-            self._columns[key] = column
-        if isinstance(column, torch.Tensor):
-            return column[relative_indices]  # (T, *shape)
-        return torch.stack(column[relative_indices][key])  # (T, C, H, W), only these T frames decoded
+        """The rows ``relative_indices`` of column ``key``, stacked: ``(T, *shape)``; only these T rows of
+        this one column are formatted (and, for an image key, decoded)."""
+        view = self._views.get(key)
+        if view is None:
+            view = self._views[key] = self.hf_dataset.select_columns([key])
+        return torch.stack(view[relative_indices][key])
 
 
 def query_hf_dataset(self: DatasetReader, query_indices: dict[str, list[int]]) -> dict:
     """``DatasetReader._query_hf_dataset`` reading only the queried column of the queried rows."""
     columns = self.__dict__.get("_fdp_delta_columns")
     if columns is None or columns.hf_dataset is not self.hf_dataset:
-        columns = _DeltaColumns(self.hf_dataset, set(self._meta.image_keys))
+        columns = _DeltaColumns(self.hf_dataset)
         self.__dict__["_fdp_delta_columns"] = columns
     result: dict = {}
     for key, q_idx in query_indices.items():
@@ -67,8 +67,9 @@ def query_hf_dataset(self: DatasetReader, query_indices: dict[str, list[int]]) -
 
 
 def install() -> bool:
-    """Replace ``DatasetReader._query_hf_dataset`` (idempotent); False when switched off by the environment."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
+    """Replace ``DatasetReader._query_hf_dataset`` (idempotent). False, with LeRobot's method kept, when
+    switched off by the environment or on a LeRobot release other than the one it was written for."""
+    if os.environ.get(ENV_SWITCH, "1") == "0" or not fixes_apply(__name__):
         uninstall()
         return False
     DatasetReader._query_hf_dataset = query_hf_dataset

@@ -13,8 +13,9 @@ at its first resumed batch; ``tests/test_resume.py`` resumed inside epoch 0, whe
 ``set_epoch(k)`` after loading epoch ``e`` selects epoch ``e + k``. An uninterrupted run never loads a
 state, so its order is unchanged; a resumed one now continues the uninterrupted run's order sample for
 sample (``tests/test_resume_epoch.py``, and bit-exact weights across an epoch boundary in
-``tests/test_resume.py``). Installed when ``lerobot_fdp`` is imported; set
-``LEROBOT_FDP_LEROBOT_RESUME_EPOCH=0`` to keep LeRobot's methods. The other half of #4692 (with several
+``tests/test_resume.py``). Installed for runs that train an FDP policy (when an ``FDPConfig`` is
+constructed), never by ``import lerobot_fdp`` alone, and only on LeRobot 0.6.1; set
+``LEROBOT_FDP_LEROBOT_RESUME_EPOCH=0`` to keep LeRobot's methods (``docs/lerobot-fixes.md``). The other half of #4692 (with several
 processes, accelerate pads an uneven last batch from the start of the sliced epoch) is not addressed.
 """
 
@@ -23,6 +24,8 @@ from __future__ import annotations
 import os
 
 from lerobot.datasets.sampler import EpisodeAwareSampler
+
+from lerobot_fdp.datasets.lerobot_version import fixes_apply
 
 ENV_SWITCH = "LEROBOT_FDP_LEROBOT_RESUME_EPOCH"
 _lerobot_load_state_dict = EpisodeAwareSampler.load_state_dict
@@ -41,8 +44,9 @@ def set_epoch(self: EpisodeAwareSampler, epoch: int) -> None:
 
 
 def install() -> bool:
-    """Patch ``EpisodeAwareSampler`` (idempotent); False when switched off by the environment."""
-    if os.environ.get(ENV_SWITCH, "1") == "0":
+    """Patch ``EpisodeAwareSampler`` (idempotent). False, with LeRobot's methods kept, when switched off
+    by the environment or on a LeRobot release other than the one it was written for."""
+    if os.environ.get(ENV_SWITCH, "1") == "0" or not fixes_apply(__name__):
         uninstall()
         return False
     EpisodeAwareSampler.load_state_dict = load_state_dict

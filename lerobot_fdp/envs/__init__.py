@@ -3,12 +3,11 @@
 - ``--env.type=adroit``: Adroit Door/Hammer/Pen/Relocate (``lerobot_fdp.envs.adroit``).
 - ``--env.type=fdp_metaworld``: the 50 Metaworld v3 tasks (``lerobot_fdp.envs.metaworld_env``).
 - ``--env.shift=none|color|distractor|occlusion``: render-only visual shifts (``lerobot_fdp.envs.shifts``).
+
+Importing it imports no simulator and sets no ``MUJOCO_GL``: the renderer is chosen when an env is built
+(``lerobot_fdp.envs.mujoco_gl``).
 """
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering, before mujoco is imported
-
-from lerobot_fdp.envs.configs import AdroitEnvConfig, FDPMetaworldEnvConfig  # noqa: E402
+from lerobot_fdp.envs.configs import AdroitEnvConfig, FDPMetaworldEnvConfig
 
 __all__ = ["AdroitEnvConfig", "FDPMetaworldEnvConfig"]

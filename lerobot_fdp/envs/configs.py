@@ -14,6 +14,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_fdp.envs.mujoco_gl import choose_mujoco_gl
 from lerobot_fdp.envs.specs import (
     ADROIT_CAMERA_NAMES,
     ADROIT_DIMS,
@@ -28,6 +29,7 @@ from lerobot_fdp.envs.specs import (
     check_choice,
     metaworld_task_names,
     placement_scale,
+    require_sim,
 )
 
 
@@ -132,6 +134,8 @@ class AdroitEnvConfig(_FDPSimEnvConfig):
         return self._common_kwargs(ADROIT_MAX_EPISODE_STEPS)
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        choose_mujoco_gl()  # before MuJoCo's first import (require_sim imports it)
+        require_sim(self.type)
         from lerobot_fdp.envs.adroit import AdroitFDPEnv
         from lerobot_fdp.envs.vector import make_vector_env
 
@@ -169,6 +173,8 @@ class FDPMetaworldEnvConfig(_FDPSimEnvConfig):
         return self._common_kwargs(METAWORLD_MAX_EPISODE_STEPS)
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        choose_mujoco_gl()  # before MuJoCo's first import (require_sim imports it)
+        require_sim(self.type)
         from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv
         from lerobot_fdp.envs.vector import make_vector_env
 

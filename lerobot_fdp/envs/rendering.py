@@ -11,12 +11,13 @@ so new viewpoints never change the model. ``scene_hook(scene)`` runs between ``u
 from __future__ import annotations
 
 import atexit
-import os
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from lerobot_fdp.envs.mujoco_gl import choose_mujoco_gl
+
+choose_mujoco_gl()  # EGL on a headless Linux host, unless the user chose: before mujoco is imported
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402

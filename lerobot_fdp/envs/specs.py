@@ -76,3 +76,27 @@ def check_choice(what: str, value: str, valid: Iterable[str]) -> str:
     if value not in valid:
         raise ValueError(f"Unknown {what} {value!r}; valid: {', '.join(valid)}")
     return value
+
+
+# The simulator packages each env type imports (the `sim` extra of pyproject.toml): they are not in
+# the plugin's own dependencies, so that installing it into a LeRobot environment adds no simulator.
+SIM_MODULES = {
+    "adroit": ("mujoco", "gymnasium_robotics"),
+    "fdp_metaworld": ("mujoco", "metaworld"),
+}
+
+
+def require_sim(env_type: str) -> None:
+    """Import ``SIM_MODULES[env_type]``; if one is missing, raise an ``ImportError`` naming the extra."""
+    import importlib
+
+    for module in SIM_MODULES[env_type]:
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name is None or err.name.split(".")[0] != module:
+                raise  # the package is there; something it imports is not
+            raise ImportError(
+                f"--env.type={env_type} needs the simulator package {module!r}, which is not installed: "
+                "install the plugin's `sim` extra, `pip install 'lerobot_policy_fdp[sim]'`"
+            ) from err

@@ -209,13 +209,20 @@ class BaseCheckpoint:
             target, top = policy, f"frozen_residuals.{len(policy.frozen_residuals) - 1}."
             state = {top + k.removeprefix("residual.") if k.startswith("residual.") else k: v for k, v in state.items()}
             new_level = tuple(f"residual.{name}" for name in policy.residual.state_dict())
+        if role != "adapted":  # what this run's cameras show in training is recorded afresh (ConstantFrames)
+            state = {k: v for k, v in state.items() if not k.startswith(CONSTANT_FRAMES)}
         missing, unexpected = target.load_state_dict(state, strict=False)
-        missing = [name for name in missing if name not in new_level]
+        missing = [name for name in missing if name not in new_level and not name.startswith(CONSTANT_FRAMES)]
         if missing or unexpected:
             raise ValueError(
                 f"The base checkpoint '{self.source}' does not fit this architecture: "
                 f"missing {sorted(missing)}, unexpected {sorted(unexpected)}."
             )
+
+
+# The policy's record of the constant frames its de-prioritised cameras showed in training: absent
+# from checkpoints saved before it existed.
+CONSTANT_FRAMES = "constant_frames."
 
 
 def adopt_architecture(config) -> None:

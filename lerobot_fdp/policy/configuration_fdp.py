@@ -14,8 +14,12 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from lerobot_fdp.policy import base_checkpoint
+from lerobot_fdp.datasets import install_lerobot_fixes
+from lerobot_fdp.policy import base_checkpoint, quantization
+from lerobot_fdp.policy.input_health import CONSTANT_CHECKS
 from lerobot_fdp.policy.priority import ModalityPriority, parse_priority, split_priority
+from lerobot_fdp.policy.quantization import QUANTIZATIONS
+from lerobot_fdp.policy.samplers import SAMPLERS
 
 logger = logging.getLogger(__name__)
 
@@ -146,7 +150,19 @@ class FDPConfig(PreTrainedConfig):
             evaluation, for every camera, of the resized image (it must fit within every camera's
             resized shape). In the residual phase None means the base's.
         num_train_timesteps: *Base-defined* [100]. DDPM training steps.
-        num_inference_steps: DDIM sampling steps.
+        num_inference_steps: Sampling steps of a chunk (``sampler``), in [1, ``num_train_timesteps``].
+        sampler: How a chunk is sampled from the trained model (training is the same for all):
+            ``ddim`` [default], ``dpm_solver`` (DPM-Solver++ 2M) or ``unipc`` (UniPC), the last two
+            diffusers' multistep schedulers, close to DDIM's chunks in fewer steps (``samplers``).
+            Every composition and real-time chunking work with each; saved with the checkpoint and
+            overridable at ``lerobot-eval``/``lerobot-rollout`` time (``--policy.sampler=``).
+        inference_quantization: ``none`` [default] or ``int8``: when the policy is loaded for
+            inference (``from_pretrained`` without a training run's dataset statistics:
+            ``lerobot-eval``, ``lerobot-rollout``, the policy server), the Linear layers of its
+            denoising networks run with int8 weights (torch.ao dynamic quantisation, per output
+            channel) while sampling; the float32 weights stay the parameters, so training, the
+            optimizer and saved checkpoints never see int8 (``quantization``). CPU only, float32
+            ``dtype``, no ``compile_model``.
         beta_schedule: *Base-defined* [squaredcos_cap_v2]. diffusers' beta schedule name.
         beta_start: *Base-defined* [0.0001]. First beta of a linear schedule.
         beta_end: *Base-defined* [0.02]. Last beta of a linear schedule.
@@ -191,6 +207,12 @@ class FDPConfig(PreTrainedConfig):
             and LeRobot's vector envs replay a finished episode's last frame until the whole batch
             ends: on push-v3 that made 54% of the default-scene chunks of a 50-episode
             ``lerobot-eval`` "frozen" (BENCHMARKS.md, the blackout table).
+        constant_input_check: When a de-prioritised camera's frame that is one value per channel over
+            all its pixels counts as failed: ``unseen`` [default] unless the policy was trained on
+            constant frames of those values (a uniform backdrop, a dark scene, a tactile pad with no
+            contact; recorded per camera during training, see ``input_health.ConstantFrames``);
+            ``any`` always (checkpoints saved before the record existed behave so under ``unseen``);
+            ``off`` never.
         rtc_config: LeRobot's real-time chunking settings (``execution_horizon``,
             ``prefix_attention_schedule``), set by ``lerobot-rollout --inference.type=rtc`` from its
             ``--inference.rtc.*`` flags; None (the default) guides with ``RTCConfig()``'s values
@@ -233,9 +255,11 @@ class FDPConfig(PreTrainedConfig):
     lowdim_hidden_dim: int | None = None
     lowdim_embed_dim: int | None = None
 
-    # Noise schedule: DDPM for training, DDIM for sampling (diffusers).
+    # Noise schedule: DDPM for training, DDIM (or DPM-Solver++ / UniPC) for sampling (diffusers); int8 inference.
     num_train_timesteps: int | None = None
     num_inference_steps: int = 8
+    sampler: str = "ddim"
+    inference_quantization: str = "none"
     beta_schedule: str | None = None
     beta_start: float | None = None
     beta_end: float | None = None
@@ -264,6 +288,7 @@ class FDPConfig(PreTrainedConfig):
     on_deprioritized_failure: str = "base"
     residual_scale: float = 1.0
     frozen_input_steps: int | None = None
+    constant_input_check: str = "unseen"
 
     # Real-time chunking (lerobot-rollout --inference.type=rtc).
     rtc_config: RTCConfig | None = None
@@ -279,6 +304,7 @@ class FDPConfig(PreTrainedConfig):
         except ValueError as error:
             logger.error("%s", error)
             raise
+        install_lerobot_fixes()  # an FDP run: LeRobot 0.6.1's data path gets lerobot_fdp.datasets' fixes
 
     def _validate(self) -> None:
         super().__post_init__()
@@ -288,6 +314,7 @@ class FDPConfig(PreTrainedConfig):
         _check_choice("zero_layer", self.zero_layer, ZERO_LAYERS)
         _check_choice("base_selection", self.base_selection, BASE_SELECTIONS)
         _check_choice("on_deprioritized_failure", self.on_deprioritized_failure, ON_DEPRIORITIZED_FAILURE)
+        _check_choice("constant_input_check", self.constant_input_check, CONSTANT_CHECKS)
         if not (isinstance(self.residual_scale, numbers.Real) and math.isfinite(self.residual_scale)
                 and self.residual_scale >= 0):
             raise ValueError(f"--policy.residual_scale={self.residual_scale} must be a finite number >= 0.")
@@ -300,6 +327,7 @@ class FDPConfig(PreTrainedConfig):
         if self.final_layer_init is not None:
             _check_choice("final_layer_init", self.final_layer_init, FINAL_LAYER_INITS)
         self._check_precision()
+        self._check_inference()
         split_priority(self.priority)  # syntax only: the keys are checked against the features later
         if not 0.0 <= self.cfg_drop_prob < 1.0:
             raise ValueError(f"--policy.cfg_drop_prob={self.cfg_drop_prob} must be in [0, 1).")
@@ -358,6 +386,21 @@ class FDPConfig(PreTrainedConfig):
                 "use --policy.dtype=bfloat16 or float32."
             )
 
+    def _check_inference(self) -> None:
+        """``sampler``, ``num_inference_steps`` (its upper bound, ``num_train_timesteps``, is checked
+        with the architecture) and ``inference_quantization`` against the device and precision."""
+        _check_choice("sampler", self.sampler, SAMPLERS)
+        _check_choice("inference_quantization", self.inference_quantization, QUANTIZATIONS)
+        if isinstance(self.num_inference_steps, bool) or not isinstance(self.num_inference_steps, numbers.Integral) or (
+            self.num_inference_steps < 1
+        ):
+            raise ValueError(
+                f"--policy.num_inference_steps={self.num_inference_steps} must be an integer >= 1 "
+                "(and at most num_train_timesteps)."
+            )
+        if self.inference_quantization == "int8":
+            quantization.check_int8_settings(self.device, self.dtype, self.compile_model)
+
     @property
     def torch_dtype(self) -> torch.dtype:
         return getattr(torch, self.dtype)
@@ -378,6 +421,11 @@ class FDPConfig(PreTrainedConfig):
             self.check_architecture()
 
     def check_architecture(self) -> None:
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise ValueError(
+                f"--policy.num_inference_steps={self.num_inference_steps} must be at most num_train_timesteps="
+                f"{self.num_train_timesteps}: a sampler takes at most one step per training timestep."
+            )
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 f"--policy.n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "

@@ -7,8 +7,8 @@ which holds the EMA weights for inference): the trained (raw) weights and the EM
 trainable parameters, the EMA's step, the count of training steps and the seed of the training
 draws. ``lerobot-train --resume=true`` restores it, so a resumed run continues exactly. Training
 draws (noise, timestep, CFG drop; the image crop) are keyed by ``(seed, step, frame index)``, not
-drawn from the global RNG, so they do not depend on how many processes share a batch or on the
-draws LeRobot's data loader makes when a run resumes.
+drawn from the global RNG (``draws.py``), so they do not depend on how many processes share a batch
+or on the draws LeRobot's data loader makes when a run resumes.
 """
 
 import logging
@@ -20,7 +20,7 @@ from typing import Self
 import torch
 import torch.nn.functional as F  # noqa: N812
 import torchvision.transforms.v2 as transforms
-from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers import DDPMScheduler
 from diffusers.training_utils import EMAModel
 from lerobot.configs import parser
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -35,17 +35,13 @@ from lerobot_fdp.nn.conditional_dit import ConditionalDiT
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
 from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix, chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
-from lerobot_fdp.policy.input_health import InputMonitor
+from lerobot_fdp.policy.draws import crop_generator, frame_keys, training_draws, validation_draws
+from lerobot_fdp.policy.input_health import ConstantFrames, InputMonitor
 from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.policy.process_group import hold_default_process_group
-from lerobot_fdp.policy.validation import (
-    ValidationLoss,
-    frame_keys,
-    frame_validation_draws,
-    keyed_generator,
-    validation_draws,
-    write_validation_loss,
-)
+from lerobot_fdp.policy.quantization import Int8Inference
+from lerobot_fdp.policy.samplers import make_sampler
+from lerobot_fdp.policy.validation import ValidationLoss, check_validation_schedule, write_validation
 
 TRAINING_STATE_FILE = "fdp_training_state.safetensors"
 TRAINING_STATE_FORMAT = "1"
@@ -68,6 +64,8 @@ class FDPPolicy(PreTrainedPolicy):
         to refuse ``lerobot-train --policy.path=<residual checkpoint>`` (see
         ``base_checkpoint.refuse_generic_fine_tuning``)."""
         refuse_generic_fine_tuning(config, kwargs.get("dataset_stats"))
+        if kwargs.get("dataset_stats") is not None:  # a lerobot-train run: refuse before its first step
+            check_validation_schedule(*_train_schedule())
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -92,7 +90,13 @@ class FDPPolicy(PreTrainedPolicy):
             config.image_features,
             config.frozen_input_steps,
             fallback="the levels below the failed input's group" if config.n_residual_levels > 1 else "the base alone",
+            constant_check=config.constant_input_check,
         )
+        # What the de-prioritised cameras showed in training: a constant frame like those is not a failure.
+        self.constant_frames = ConstantFrames(
+            {key: self._input_shape(key) for key in self._monitor.image_keys}
+        )
+        self._monitor.constant_frames = self.constant_frames
         self.base = ConditionalDiT(
             {key: features[key] for key in config.base_keys},
             action_dim,
@@ -119,8 +123,9 @@ class FDPPolicy(PreTrainedPolicy):
             clip_sample_range=config.clip_sample_range,
             prediction_type="epsilon",
         )
-        self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config)
-        self.sampler.set_timesteps(config.num_inference_steps)
+        # The chunk's sampler (--policy.sampler; ddim: DDIMScheduler.from_config(...).set_timesteps(steps)).
+        self.sampler = make_sampler(config.sampler, self.noise_scheduler, config.num_inference_steps)
+        self._int8: Int8Inference | None = None  # int8 copies for inference, set by from_pretrained
         if config.crop_shape is not None:
             self._train_crop = transforms.RandomCrop(config.crop_shape)
             self._eval_crop = transforms.CenterCrop(config.crop_shape)
@@ -175,24 +180,26 @@ class FDPPolicy(PreTrainedPolicy):
         uniforms = None
         if self.training:
             hold_default_process_group()  # so that a multi-process run ends (see process_group.py)
-            step_generator = None if keys is None else keyed_generator(self._draw_seed, self._train_steps, 0)
-            observations = self._observations(batch, crop_generator=step_generator)
+            crops = None if keys is None else crop_generator(self._draw_seed, self._train_steps)
+            observations = self._observations(batch, crop_generator=crops)
             _check_finite({ACTION: actions})
+            self.constant_frames.record(observations)
             if keys is None:
                 noise = torch.randn_like(actions)
                 timesteps = torch.randint(
                     0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
                 )
             else:
-                noise, timesteps, uniforms = self._keyed_draws(actions, keys)
+                noise, timesteps, uniforms = training_draws(
+                    actions, self.config.num_train_timesteps, self._draw_seed, self._train_steps, keys
+                )
             self._train_steps += 1
         else:  # lerobot-train's held-out evaluation (--dataset.eval_split): the same draws every round
             observations = self._observations(batch)
             _check_finite({ACTION: actions})
-            if keys is None:
-                noise, timesteps = validation_draws(actions, self.config.num_train_timesteps, self._validation.batches)
-            else:
-                noise, timesteps = frame_validation_draws(actions, self.config.num_train_timesteps, keys)
+            noise, timesteps, uniforms = validation_draws(
+                actions, self.config.num_train_timesteps, keys, batch_index=self._validation.batches
+            )
         noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
         with self._autocast():
             predicted = self._training_noise(noisy_actions, timesteps, observations, uniforms)
@@ -200,23 +207,6 @@ class FDPPolicy(PreTrainedPolicy):
         if not self.training:
             self._validation.add(loss, keys)
         return (loss.mean() if reduction == "mean" else loss), None
-
-    def _keyed_draws(self, actions: Tensor, keys: list[tuple[int, int]]) -> tuple[Tensor, Tensor, Tensor]:
-        """Noise (B, H, A), timesteps (B,) and CFG-drop uniforms (B,) of one training step, each
-        sample's from a generator keyed by ``(seed, step, frame)``: a frame gets the same draws
-        whichever process and batch position it lands in."""
-        noise, timesteps, uniforms = [], [], []
-        for dataset_index, frame in keys:
-            generator = keyed_generator(self._draw_seed, self._train_steps, 1, dataset_index, frame)
-            noise.append(torch.randn(actions.shape[1:], generator=generator))
-            timesteps.append(torch.randint(0, self.config.num_train_timesteps, (1,), generator=generator))
-            uniforms.append(torch.rand((1,), generator=generator))
-        device = actions.device
-        return (
-            torch.stack(noise).to(device=device, dtype=actions.dtype),
-            torch.cat(timesteps).to(device),
-            torch.cat(uniforms).to(device),
-        )
 
     @torch.no_grad()
     def predict_action_chunk(
@@ -235,6 +225,7 @@ class FDPPolicy(PreTrainedPolicy):
         (``lerobot-rollout --inference.type=rtc``); the chunk inpaints the left-over of the previous
         one, its first ``inference_delay`` actions equal to it (``chunk_inpainting``).
         """
+        self._require_inputs(batch)
         self._monitor.observe(_latest_frame(batch, self.config.input_features))
         observations = self._observations(batch, inference=True)
         prefix = chunk_prefix(
@@ -267,7 +258,7 @@ class FDPPolicy(PreTrainedPolicy):
         device = next(x for x in observations.values() if x is not None).device
         failures = self._monitor.check(observations, batch, device)
         if failures.reasons and config.on_deprioritized_failure == "error":
-            key, reason = next(iter(failures.reasons.items()))
+            key, reason = failures.first()
             raise ValueError(
                 f"De-prioritised input '{key}' failed ({reason}) with --policy.on_deprioritized_failure=error; "
                 "'base' acts on the FDP base alone instead."
@@ -284,13 +275,13 @@ class FDPPolicy(PreTrainedPolicy):
             for key, failed in failures.samples.items():  # level j reads groups 0 .. j
                 reads = torch.arange(1, levels + 1, device=device) >= priority.group_of(key)  # (L,)
                 weight = weight.masked_fill(failed[:, None] & reads[None, :], 0.0)
-            for key in failures.reasons:
+            for key, failed in failures.samples.items():  # each key zeroed in its own failed samples only
                 x = observations[key]
                 if x is None:
                     shape = (batch, config.n_obs_steps, *self._input_shape(key))
                     observations[key] = torch.zeros(shape, device=device)
                 else:
-                    mask = failures.failed.view(-1, *[1] * (x.ndim - 1))
+                    mask = failed.view(-1, *[1] * (x.ndim - 1))
                     observations[key] = torch.where(mask, torch.zeros_like(x), x)
         return weight
 
@@ -311,8 +302,11 @@ class FDPPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls from the
-        last ``n_obs_steps`` observations."""
+        last ``n_obs_steps`` observations. Every call must hold every input but a de-prioritised one
+        under ``on_deprioritized_failure=base`` (its history is then dropped, not reused): a missing
+        input raises naming it, even between chunks, rather than acting on its stale history."""
         batch = {key: value for key, value in batch.items() if key != ACTION}
+        self._require_inputs(batch)
         self._monitor.observe(batch)
         for key in self._monitor.keys:  # a de-prioritised input gone: its history is stale, not current
             if key not in batch:
@@ -322,6 +316,26 @@ class FDPPolicy(PreTrainedPolicy):
             history = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys if self._queues[key]}
             self._queues[ACTION].extend(self._chunk(self._observations(history, inference=True), noise).transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+    def _tolerated_missing(self) -> tuple[str, ...]:
+        """The inputs that may be absent at inference: the de-prioritised ones when the policy acts on
+        the levels below them instead (``on_deprioritized_failure=base``)."""
+        return self._monitor.keys if self.config.on_deprioritized_failure == "base" else ()
+
+    def _require_inputs(self, batch: dict[str, Tensor]) -> None:
+        """Raise naming the first input this policy reads that ``batch`` lacks (and may not)."""
+        tolerated = self._tolerated_missing()
+        for key in self.input_keys:
+            if key not in batch and key not in tolerated:
+                why = (
+                    "a prioritised input has no fallback"
+                    if key not in self.deprioritized_keys
+                    else f"--policy.on_deprioritized_failure={self.config.on_deprioritized_failure} needs it"
+                )
+                raise KeyError(
+                    f"Observation '{key}' is missing; this FDP policy reads {list(self.input_keys)} ({why}; "
+                    "its last frame would be stale)."
+                )
 
     @torch.no_grad()
     def validation_loss(self, batches) -> float:
@@ -337,7 +351,9 @@ class FDPPolicy(PreTrainedPolicy):
         return self._validation.last
 
     def update(self) -> None:
-        """Called by lerobot-train after every optimizer step: advance the EMA of the weights."""
+        """Called by lerobot-train after every optimizer step (on every process): advance the EMA of the
+        weights; share what the cameras showed in training between processes."""
+        self.constant_frames.sync()
         if not self.config.use_ema:
             return
         parameters = self._trainable_parameters()
@@ -357,7 +373,7 @@ class FDPPolicy(PreTrainedPolicy):
             self.frozen_residuals.eval()
         self._set_ema_weights(not mode)
         if mode:
-            self._validation.close_round()
+            self._validation.close_round(step=self._train_steps)
         return self
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
@@ -366,8 +382,9 @@ class FDPPolicy(PreTrainedPolicy):
         artefact) and under FSDP (``state_dict`` given: the local parameters are shards)."""
         with self._ema_weights():
             super()._save_pretrained(save_directory, state_dict=state_dict)
-        if self._validation.last is not None:
-            write_validation_loss(save_directory, self._validation.last)
+        if self._validation.history:  # the loss at this checkpoint's step, and the curve so far
+            step = self._train_steps
+            write_validation(save_directory, step, self._validation.at(step), self._validation.history)
         if state_dict is None and not self._saving_for_hub and (self._train_steps or self._ema is not None):
             self._save_training_state(Path(save_directory) / TRAINING_STATE_FILE)
 
@@ -388,6 +405,10 @@ class FDPPolicy(PreTrainedPolicy):
         (``lerobot-train --resume=true --config_path=...``; ``--policy.path`` fine-tunes the saved
         EMA weights with a fresh EMA and optimizer instead). lerobot-eval and plain
         ``from_pretrained`` calls pass no statistics and load the EMA weights alone.
+
+        Such an inference load with ``inference_quantization=int8`` also builds the int8 copies that
+        sampling uses (``quantization.Int8Inference``); it raises here where int8 cannot run. A
+        training run (dataset statistics given) samples in float32.
         """
         policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         if training_state is None:
@@ -402,6 +423,9 @@ class FDPPolicy(PreTrainedPolicy):
                     TRAINING_STATE_FILE,
                     pretrained_name_or_path,
                 )
+        inference = not training_state and kwargs.get("dataset_stats") is None
+        if policy.config.inference_quantization == "int8" and inference:
+            policy._int8 = Int8Inference(policy)
         return policy
 
     def _trainable_names(self) -> list[str]:
@@ -569,32 +593,36 @@ class FDPPolicy(PreTrainedPolicy):
         prefix: ChunkPrefix | None = None,
         residual_weight: Tensor | None = None,
     ) -> Tensor:
-        """DDIM over the composed noise prediction. Returns the whole chunk (B, H, A); with a
-        ``prefix``, each step's prediction is pulled towards it (``ChunkPrefix.guide``);
-        ``residual_weight`` (B,) weighs the residual (``_residual_weight``).
+        """The sampler (``--policy.sampler``: DDIM, DPM-Solver++ or UniPC, ``samplers``) over the
+        composed noise prediction. Returns the whole chunk (B, H, A); with a ``prefix``, each step's
+        prediction is pulled towards it (``ChunkPrefix.guide``); ``residual_weight`` (B,) weighs the
+        residual (``_residual_weight``).
 
         Everything fixed within a chunk is computed once: the observation encodings and the AdaLN
         modulations of the networks whose conditioning does not depend on the noisy actions, for
-        all DDIM steps in one batch. The chunk itself stays float32; the networks run in ``dtype``.
+        all steps in one batch. The chunk itself stays float32; the networks run in ``dtype``, or,
+        for a policy loaded with ``inference_quantization=int8``, with int8 Linears in eval mode.
         """
-        with self._autocast():
-            context = self._context(observations)
-            step_modulations = self._step_modulations(context)
-        batch = context[0].shape[0]
-        shape = (batch, self.config.horizon, self.config.action_feature.shape[0])
-        x = noise if noise is not None else torch.randn(shape, device=context[0].device)
-        denoise = self._denoiser()
-        for t, modulations in zip(self.sampler.timesteps, step_modulations, strict=True):
-            timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
+        int8 = self._int8.swapped(self) if self._int8 is not None and not self.training else nullcontext()
+        with int8:
             with self._autocast():
-                eps = denoise(x, timesteps, context, modulations, residual_weight).float()  # (B, H, A)
-            if prefix is not None:
-                eps = prefix.guide(eps, x, self.sampler.alphas_cumprod[int(t)].to(x.device))
-            x = self.sampler.step(eps, t, x).prev_sample  # (B, H, A), float32
+                context = self._context(observations)
+                step_modulations = self._step_modulations(context)
+            batch = context[0].shape[0]
+            shape = (batch, self.config.horizon, self.config.action_feature.shape[0])
+            x = noise if noise is not None else torch.randn(shape, device=context[0].device)
+            denoise = self._denoiser()
+            for t, modulations in zip(self.sampler.timesteps, step_modulations, strict=True):
+                timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
+                with self._autocast():
+                    eps = denoise(x, timesteps, context, modulations, residual_weight).float()  # (B, H, A)
+                if prefix is not None:
+                    eps = prefix.guide(eps, x, self.sampler.alphas_cumprod[int(t)].to(x.device))
+                x = self.sampler.step(eps, t, x).prev_sample  # (B, H, A), float32
         return x
 
     def _step_modulations(self, context) -> list[dict[str, list[Tensor] | None]]:
-        """Per DDIM step, the AdaLN modulations of the base (and of an output/PoCo residual, whose
+        """Per sampling step, the AdaLN modulations of the base (and of an output/PoCo residual, whose
         conditioning is fixed too), computed for every step at once: one matmul per layer reads its
         weights once per chunk. The block-wise residual is conditioned on the noisy actions, so its
         modulations are computed at each step."""
@@ -641,7 +669,7 @@ class FDPPolicy(PreTrainedPolicy):
         (in training, one random window per camera for the whole batch, its offsets drawn from
         ``crop_generator`` if given). At ``inference`` with ``on_deprioritized_failure=base``, a missing
         de-prioritised input is None and its non-finite values are left to ``_residual_weight``."""
-        tolerated = self._monitor.keys if inference and self.config.on_deprioritized_failure == "base" else ()
+        tolerated = self._tolerated_missing() if inference else ()
         observations = {}
         for key in self.input_keys:
             if key not in batch and key in tolerated:
@@ -733,3 +761,15 @@ def _check_finite(tensors: dict[str, Tensor]) -> None:
     if not bool(flags.all()):
         bad = next(key for key, ok in zip(tensors, flags.tolist(), strict=True) if not ok)
         raise ValueError(f"'{bad}' contains NaN or inf values.")
+
+
+def _train_schedule() -> tuple[int | None, int | None]:
+    """``lerobot-train``'s ``--eval_steps`` and ``--save_freq`` (their defaults when not given), or
+    ``(None, None)`` when they are not on the command line (a resume from a saved train config)."""
+    from lerobot.configs.train import TrainPipelineConfig
+
+    eval_steps, save_freq = parser.parse_arg("eval_steps"), parser.parse_arg("save_freq")
+    if eval_steps is None:
+        return None, None
+    defaults = TrainPipelineConfig.__dataclass_fields__
+    return int(eval_steps), int(save_freq if save_freq is not None else defaults["save_freq"].default)

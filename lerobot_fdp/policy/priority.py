@@ -9,16 +9,25 @@ more groups chain it (``prop>env-state>vision``): level 0 is the base on the fir
 two-factor one. Within a group, entries are comma-joined and each entry is an alias or an explicit
 feature key:
 
-==============  =========================================================
-alias           feature keys
-==============  =========================================================
-``prop``        ``observation.state``
-``env-state``   ``observation.environment_state``
-``vision``      every ``observation.images.*`` key
-``tactile``     every key starting with ``observation.tactile``
-``pcd``         every key starting with ``observation.pointcloud``
-``*``           every input feature not named elsewhere in the string
-==============  =========================================================
+=============  ===========================================================================
+alias          input features
+=============  ===========================================================================
+``prop``       LeRobot's ``observation.state`` (type ``STATE``); on a dataset without that
+               key, every ``STATE`` feature the ``tactile``/``pcd`` rules leave
+``env-state``  the ``ENV`` feature(s) (LeRobot's ``observation.environment_state``)
+``vision``     every ``VISUAL`` feature, whatever its key (``observation.image``,
+               ``observation.images.*``), except those the ``tactile``/``pcd`` rules claim
+``tactile``    every key starting with ``observation.tactile`` (LeRobot has no type for it)
+``pcd``        every key starting with ``observation.pointcloud`` (nor for this)
+``*``          every input feature not named elsewhere in the string
+=============  ===========================================================================
+
+The types are LeRobot's ``FeatureType`` (``lerobot.utils.feature_utils.dataset_to_policy_features``
+gives a dataset's: ``VISUAL`` for image and video features, ``ENV`` for
+``observation.environment_state``, ``STATE`` for any other ``observation.*`` key), so
+``--policy.priority=prop>vision`` means the same on PushT's ``observation.image`` as on ALOHA's
+``observation.images.top``. Given bare keys rather than features, ``parse_priority`` types them by
+LeRobot's key conventions (``feature_type``).
 
 A single group (``prop,vision``) conditions one model on everything: the DP-DiT baseline.
 
@@ -28,19 +37,23 @@ the entries to keys once the dataset's features are known.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_PREFIX, OBS_STATE
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import (
+    OBS_ENV_STATE,
+    OBS_IMAGE,
+    OBS_IMAGES,
+    OBS_PREFIX,
+    OBS_STATE,
+)
 
 REST = "*"
-_EXACT_ALIASES = {"prop": OBS_STATE, "env-state": OBS_ENV_STATE}
-_PREFIX_ALIASES = {
-    "vision": OBS_IMAGES + ".",
-    "tactile": OBS_PREFIX + "tactile",
-    "pcd": OBS_PREFIX + "pointcloud",
-}
-ALIASES = (*_EXACT_ALIASES, *_PREFIX_ALIASES, REST)
+_TYPE_ALIASES = {"prop": FeatureType.STATE, "env-state": FeatureType.ENV, "vision": FeatureType.VISUAL}
+_PREFERRED_KEY = {"prop": OBS_STATE}  # where the dataset has it, 'prop' is this key alone (as before types)
+_PREFIX_ALIASES = {"tactile": OBS_PREFIX + "tactile", "pcd": OBS_PREFIX + "pointcloud"}
+ALIASES = ("prop", "env-state", "vision", *_PREFIX_ALIASES, REST)
 
 
 @dataclass(frozen=True)
@@ -98,15 +111,32 @@ def split_priority(spec: str) -> tuple[tuple[str, ...], ...]:
     return tuple(groups)
 
 
-def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
-    """Resolve ``spec`` against the dataset's input feature keys ``available``.
+def feature_type(key: str) -> FeatureType:
+    """The ``FeatureType`` LeRobot gives an input key by its conventions alone (no dtype known):
+    ``VISUAL`` for ``observation.image`` and ``observation.images.*``, ``ENV`` for
+    ``observation.environment_state``, ``STATE`` for any other ``observation.*`` key."""
+    if key == OBS_IMAGE or key.startswith(OBS_IMAGES + "."):
+        return FeatureType.VISUAL
+    if key == OBS_ENV_STATE:
+        return FeatureType.ENV
+    return FeatureType.STATE
 
-    Raises ``ValueError`` naming the offending entry and the available keys for a syntax error
-    (``split_priority``), a feature key the dataset lacks, an alias matching none of its
+
+def parse_priority(spec: str, available: Mapping[str, PolicyFeature] | Iterable[str]) -> ModalityPriority:
+    """Resolve ``spec`` against the dataset's input features ``available``: a mapping of keys to
+    LeRobot ``PolicyFeature`` (``config.input_features``), whose types the aliases follow, or bare
+    keys, typed by ``feature_type``. Action features in a mapping are ignored.
+
+    Raises ``ValueError`` naming the offending entry and the available keys with their types for a
+    syntax error (``split_priority``), a feature key the dataset lacks, an alias matching none of its
     features, or a key in two groups.
     """
-    available = list(available)
-    shown = ", ".join(available) or "(none)"
+    if isinstance(available, Mapping):
+        types = {key: feature.type for key, feature in available.items() if feature.type is not FeatureType.ACTION}
+    else:
+        types = {key: feature_type(key) for key in available}
+    available = list(types)
+    shown = describe_features(types)
     try:
         entries_per_group = split_priority(spec)
     except ValueError as error:
@@ -116,7 +146,7 @@ def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
     for entries in entries_per_group:
         for entry in entries:
             if entry != REST:
-                named.update(_expand(entry, available, spec))
+                named.update(_expand(entry, types, spec))
     owner: dict[str, int] = {}
     groups = []
     for index, entries in enumerate(entries_per_group):
@@ -125,10 +155,10 @@ def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
             if entry == REST:
                 expanded = [key for key in available if key not in named]
             else:
-                expanded = _expand(entry, available, spec)
+                expanded = _expand(entry, types, spec)
             if not expanded:
                 raise ValueError(
-                    f"{FLAG}='{spec}': '{entry}' matches no input feature of the dataset. "
+                    f"{FLAG}='{spec}': '{entry}' matches no input feature of the dataset ({_RULES[entry]}). "
                     f"Available keys: {shown}."
                 )
             for key in expanded:
@@ -144,16 +174,33 @@ def parse_priority(spec: str, available: Iterable[str]) -> ModalityPriority:
     return ModalityPriority(tuple(groups))
 
 
-def _expand(entry: str, available: list[str], spec: str) -> list[str]:
-    """The keys of ``available`` that an entry other than ``*`` names (its syntax already checked)."""
-    if entry in _EXACT_ALIASES:
-        key = _EXACT_ALIASES[entry]
-        return [key] if key in available else []
+_RULES = {
+    "prop": f"'prop' is {OBS_STATE}, or else the features of type STATE",
+    "env-state": "'env-state' is the features of type ENV",
+    "vision": "'vision' is the features of type VISUAL",
+    "tactile": f"LeRobot has no type for tactile: 'tactile' is the keys starting with {_PREFIX_ALIASES['tactile']}",
+    "pcd": f"LeRobot has no type for point clouds: 'pcd' is the keys starting with {_PREFIX_ALIASES['pcd']}",
+    REST: "'*' is every input feature that no other entry names",
+}
+
+
+def describe_features(types: Mapping[str, FeatureType]) -> str:
+    """``key (TYPE), ...`` for error messages; ``(none)`` when empty."""
+    return ", ".join(f"{key} ({feature.value})" for key, feature in types.items()) or "(none)"
+
+
+def _expand(entry: str, types: Mapping[str, FeatureType], spec: str) -> list[str]:
+    """The keys of ``types`` that an entry other than ``*`` names (its syntax already checked)."""
     if entry in _PREFIX_ALIASES:
-        return [key for key in available if key.startswith(_PREFIX_ALIASES[entry])]
-    if entry not in available:
+        return [key for key in types if key.startswith(_PREFIX_ALIASES[entry])]
+    if entry in _TYPE_ALIASES:
+        if _PREFERRED_KEY.get(entry) in types:
+            return [_PREFERRED_KEY[entry]]
+        keyed = tuple(_PREFIX_ALIASES.values())
+        return [key for key, kind in types.items() if kind is _TYPE_ALIASES[entry] and not key.startswith(keyed)]
+    if entry not in types:
         raise ValueError(
             f"{FLAG}='{spec}': feature key '{entry}' is not an input of the dataset. "
-            f"Available keys: {', '.join(available) or '(none)'}."
+            f"Available keys: {describe_features(types)}."
         )
     return [entry]

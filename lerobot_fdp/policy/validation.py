@@ -1,16 +1,21 @@
 """Choosing the base checkpoint by its loss on held-out episodes.
 
-During the base phase, ``lerobot-train --dataset.eval_split=0.1 --eval_steps=N --save_freq=N``
-evaluates the denoising loss on held-out episodes before each checkpoint; the policy records it
-and writes ``validation.json`` next to the checkpoint's weights. The residual phase, given
+During the base phase, ``lerobot-train --dataset.eval_split=0.1 --eval_steps=N --save_freq=M``
+evaluates the denoising loss on held-out episodes every ``N`` steps (before the checkpoint of the
+same step, in LeRobot's loop); the policy records each round with its step and writes
+``validation.json`` next to a checkpoint's weights: the loss measured *at that checkpoint's step*
+and every round so far (``history``, the finer curve when ``N`` < ``M``). A checkpoint saved at a
+step with no round carries no loss of its own, so ``M`` must be a multiple of ``N``: the policy refuses
+any other pair before the first training step. The residual phase, given
 ``--policy.base_path=<base run dir> --policy.base_selection=validation``, takes the checkpoint with
-the lowest recorded loss (the paper's ablation found this best).
+the lowest loss at its own step (the paper's ablation found this best).
 
 The recorded loss is the mean over the held-out frames, each scored with noise and a timestep that
-depend only on the frame (its dataset ``index``), never on the batch it falls in, the round, or the
-process that scores it: every checkpoint is compared on identical draws, and a run with several
-processes (accelerate shards the held-out set and pads the last shard with repeated frames) records
-the same value as one process (frames are gathered across processes and counted once).
+depend only on the frame (its dataset ``index``; ``draws.validation_draws``), never on the batch it
+falls in, the round, or the process that scores it: every checkpoint is compared on identical draws,
+and a run with several processes (accelerate shards the held-out set and pads the last shard with
+repeated frames) records the same value as one process (frames are gathered across processes and
+counted once).
 """
 
 from __future__ import annotations
@@ -20,69 +25,14 @@ import logging
 import math
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
 VALIDATION_FILE = "validation.json"
-VALIDATION_SEED = 0
-_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 # A held-out frame: (dataset index in a multi-dataset, frame index); a batch without frame indices
 # gets ("batch", process rank, batch number, position) keys instead.
 FrameKey = tuple
-
-
-def keyed_generator(*key: int) -> torch.Generator:
-    """A CPU generator seeded by a tuple of non-negative integers (mixed by numpy's SeedSequence, so
-    neighbouring keys give unrelated streams)."""
-    seed = int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, dtype=np.uint64)[0])
-    return torch.Generator().manual_seed(seed)
-
-
-def frame_keys(batch: dict) -> list[tuple[int, int]] | None:
-    """``(dataset_index, index)`` of every sample of a LeRobot batch, or None without ``index``."""
-    index = batch.get("index")
-    if not isinstance(index, Tensor) or index.ndim > 1:
-        return None
-    frames = index.reshape(-1).tolist()
-    datasets = batch.get("dataset_index")
-    datasets = datasets.reshape(-1).tolist() if isinstance(datasets, Tensor) else [0] * len(frames)
-    if len(datasets) != len(frames):
-        return None
-    return [(int(d), int(f)) for d, f in zip(datasets, frames, strict=True)]
-
-
-def frame_validation_draws(actions: Tensor, num_train_timesteps: int, keys: list[tuple[int, int]]):
-    """Noise (B, H, A) and timesteps (B,) of held-out frames, each a function of the frame alone.
-
-    The noise comes from a generator keyed by the frame; the timestep is the frame index's place in
-    the golden-ratio sequence, so any run of consecutive frames (an episode) covers the schedule
-    evenly, as ``validation_draws`` does within a batch.
-    """
-    noise = torch.stack(
-        [torch.randn(actions.shape[1:], generator=keyed_generator(VALIDATION_SEED, *key)) for key in keys]
-    )
-    frames = torch.tensor([key[-1] for key in keys], dtype=torch.float64)
-    timesteps = ((frames * _GOLDEN + 0.5) % 1.0 * num_train_timesteps).long().clamp(max=num_train_timesteps - 1)
-    return noise.to(device=actions.device, dtype=actions.dtype), timesteps.to(actions.device)
-
-
-def validation_draws(actions: Tensor, num_train_timesteps: int, batch_index: int) -> tuple[Tensor, Tensor]:
-    """Noise (B, H, A) and timesteps (B,) for the ``batch_index``-th held-out batch of a round, for
-    batches that carry no frame ``index`` (``frame_validation_draws`` is used when they do).
-
-    Every round (every checkpoint) scores the same held-out frames with the same noise, at timesteps
-    spread evenly over the schedule, so checkpoints are compared on identical draws: with a held-out
-    set of one or two episodes, fresh random draws per round make the choice mostly noise.
-    """
-    generator = torch.Generator().manual_seed(VALIDATION_SEED + batch_index)
-    noise = torch.randn(actions.shape, generator=generator).to(device=actions.device, dtype=actions.dtype)
-    size = actions.shape[0]
-    offset = torch.rand((), generator=generator)
-    timesteps = ((torch.arange(size) + offset) * num_train_timesteps / size).long()
-    order = torch.randperm(size, generator=generator)  # decorrelate timestep from frame order
-    return noise, timesteps[order].clamp(max=num_train_timesteps - 1).to(actions.device)
 
 
 def _distributed() -> bool:
@@ -92,12 +42,15 @@ def _distributed() -> bool:
 class ValidationLoss:
     """The losses of one evaluation round (eval-mode ``forward`` calls), per held-out frame; closing
     the round gathers them from every process (a collective: every rank closes the round), counts a
-    frame seen twice (accelerate's padding) once, and averages."""
+    frame seen twice (accelerate's padding) once, and averages. ``history``: {training step: loss} of
+    every closed round; ``last`` and ``last_step``: the newest."""
 
     def __init__(self):
         self._losses: dict[FrameKey, float] = {}
         self._count = 0
+        self.history: dict[int, float] = {}
         self.last: float | None = None
+        self.last_step: int | None = None
 
     def add(self, losses: Tensor, keys: list[tuple[int, int]] | None = None) -> None:
         """``losses``: (B,) per-sample losses of one batch; ``keys``: its frames (``frame_keys``)."""
@@ -114,7 +67,8 @@ class ValidationLoss:
         """Held-out batches scored so far in the current round."""
         return self._count
 
-    def close_round(self) -> None:
+    def close_round(self, step: int | None = None) -> None:
+        """Average the round; ``step``: the training step it was measured at (kept in ``history``)."""
         if not self._count:
             return
         losses = self._losses
@@ -126,27 +80,56 @@ class ValidationLoss:
                 for key, value in part.items():
                     losses.setdefault(key, value)
         self.last = math.fsum(losses.values()) / len(losses)  # exactly rounded: independent of the order
+        self.last_step = step
+        if step is not None:
+            self.history[step] = self.last
         self._losses, self._count = {}, 0
 
+    def at(self, step: int) -> float | None:
+        """The loss measured at training step ``step``, or None if no round closed there."""
+        return self.history.get(step)
 
-def write_validation_loss(directory: Path, loss: float) -> None:
-    (Path(directory) / VALIDATION_FILE).write_text(json.dumps({"validation_loss": loss}))
+
+def write_validation(directory: Path, step: int, loss: float | None, history: dict[int, float]) -> None:
+    """``validation.json``: the loss at the checkpoint's own ``step`` (None if none was measured there)
+    and every round so far."""
+    record = {"validation_loss": loss, "step": step, "history": {str(k): v for k, v in sorted(history.items())}}
+    (Path(directory) / VALIDATION_FILE).write_text(json.dumps(record))
+
+
+def own_step_loss(path: Path) -> float | None:
+    """The loss a ``validation.json`` records at its checkpoint's own step (files written before
+    per-step records, with ``eval_steps == save_freq``, hold only that)."""
+    return json.loads(Path(path).read_text()).get("validation_loss")
+
+
+def check_validation_schedule(eval_steps: int | None, save_freq: int | None) -> None:
+    """Refuse a ``lerobot-train`` schedule whose checkpoints cannot carry the loss of their own step."""
+    if eval_steps and save_freq and save_freq % eval_steps:
+        raise ValueError(
+            f"--save_freq={save_freq} is not a multiple of --eval_steps={eval_steps}: a checkpoint would record "
+            "a held-out loss measured at another step, and --policy.base_selection=validation would choose by it. "
+            "Use --eval_steps=N --save_freq=k*N (N < save_freq validates more finely than it saves: each "
+            "checkpoint's validation.json keeps the whole curve under 'history')."
+        )
 
 
 def best_checkpoint(run_dir: str) -> Path:
-    """The ``pretrained_model`` folder with the lowest validation loss in a lerobot-train run
-    (its output dir or its ``checkpoints`` dir); logs the chosen step and loss."""
+    """The ``pretrained_model`` folder with the lowest validation loss at its own step in a lerobot-train
+    run (its output dir or its ``checkpoints`` dir); logs the chosen step and loss."""
     root = Path(run_dir).expanduser()
     checkpoints = root / "checkpoints" if (root / "checkpoints").is_dir() else root
-    scored = []
+    scored, unscored = [], []
     for path in sorted(checkpoints.glob(f"*/pretrained_model/{VALIDATION_FILE}")):
         if path.parent.parent.is_symlink():  # "last" points at one of the numbered steps
             continue
-        scored.append((json.loads(path.read_text())["validation_loss"], path.parent))
+        loss = own_step_loss(path)
+        (unscored if loss is None else scored).append((loss, path.parent))
     if not scored:
         raise FileNotFoundError(
-            f"No {VALIDATION_FILE} under '{checkpoints}/*/pretrained_model'. Train the base with "
-            "--dataset.eval_split=0.1 --eval_steps=N --save_freq=N so that each checkpoint is validated."
+            f"No checkpoint under '{checkpoints}/*/pretrained_model' records a {VALIDATION_FILE} loss at its own "
+            "step. Train the base with --dataset.eval_split=0.1 --eval_steps=N --save_freq=k*N so that each "
+            "checkpoint is validated."
         )
     loss, chosen = min(scored, key=lambda item: item[0])
     message = (
@@ -154,6 +137,8 @@ def best_checkpoint(run_dir: str) -> Path:
         f"({len(scored)} checkpoints: "
         + ", ".join(f"{p.parent.name}={value:.4f}" for value, p in scored)
         + ")"
+        + (f"; not validated at their step, so not candidates: {', '.join(p.parent.name for _, p in unscored)}"
+           if unscored else "")
     )
     logging.info(message)
     print(message, flush=True)

@@ -16,24 +16,21 @@ diagnostics over each episode under camera frames at chunk starts).
 
 import json
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import torch
+from lerobot import envs
+from lerobot.configs import PreTrainedConfig, parser
+from lerobot.envs.factory import make_env, make_env_pre_post_processors
+from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.processor import NormalizerProcessorStep
+from lerobot.utils.constants import ACTION
+from lerobot.utils.utils import init_logging
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from lerobot import envs  # noqa: E402
-from lerobot.configs import PreTrainedConfig, parser  # noqa: E402
-from lerobot.envs.factory import make_env, make_env_pre_post_processors  # noqa: E402
-from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation  # noqa: E402
-from lerobot.policies.factory import make_policy, make_pre_post_processors  # noqa: E402
-from lerobot.processor import NormalizerProcessorStep  # noqa: E402
-from lerobot.utils.constants import ACTION  # noqa: E402
-from lerobot.utils.utils import init_logging  # noqa: E402
-
-from lerobot_fdp.policy.influence import chunk_influence, normalised_mean  # noqa: E402
+from lerobot_fdp.policy.influence import chunk_influence, normalised_mean
 
 logger = logging.getLogger(__name__)
 

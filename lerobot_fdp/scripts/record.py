@@ -20,16 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from lerobot_fdp.envs.specs import (  # noqa: E402
+from lerobot_fdp.envs.mujoco_gl import choose_mujoco_gl
+from lerobot_fdp.envs.specs import (
     ADROIT_CAMERA_NAMES,
     ADROIT_DIMS,
     ADROIT_FPS,
@@ -165,6 +163,7 @@ def record(args: argparse.Namespace) -> dict:
     cams = validate(args)
     from tqdm import tqdm
 
+    choose_mujoco_gl()  # before the experts and envs import MuJoCo
     from lerobot_fdp.experts import make_expert
 
     expert = make_expert(args.env, args.task, args.noise)  # fails before writing if no expert

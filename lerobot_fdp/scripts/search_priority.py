@@ -61,6 +61,7 @@ from lerobot_fdp.search.ranking import (
     pairwise_agreement,
     validation_ranking,
 )
+from lerobot_fdp.search.success import check_reports_success
 
 logger = logging.getLogger(__name__)
 
@@ -221,11 +222,13 @@ def _eval_flags(args: argparse.Namespace, env_flags: list[str], device: list[str
         if name.split(".")[0] not in fields:
             raise ValueError(f"{flag}: '{name}' is not a field of the {args.env_type} env config.")
     try:
-        draccus.parse(config_class,
-                      args=[f"--task={args.env_task}", *("--" + flag.removeprefix("--env.") for flag in env_flags)])
+        env_config = draccus.parse(
+            config_class, args=[f"--task={args.env_task}", *("--" + flag.removeprefix("--env.") for flag in env_flags)]
+        )
     except (draccus.utils.ParsingError, ValueError) as error:
         raise ValueError(f"--env.type={args.env_type} --env.task={args.env_task} {' '.join(env_flags)}: "
                          f"{getattr(error, '__cause__', None) or error}") from None
+    check_reports_success(env_config, "lerobot-fdp-search")  # else lerobot-eval's pc_success reads 100 for all
     return [
         f"--env.type={args.env_type}", f"--env.task={args.env_task}", *env_flags,
         f"--eval.n_episodes={args.n_episodes}", f"--eval.batch_size={min(args.eval_batch_size, args.n_episodes)}",

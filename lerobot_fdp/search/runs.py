@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_fdp.policy.validation import VALIDATION_FILE
+from lerobot_fdp.policy.validation import VALIDATION_FILE, own_step_loss
 
 logger = logging.getLogger(__name__)
 
@@ -69,8 +69,9 @@ def validation_curve(run_dir: Path) -> list[tuple[int, float]]:
     curve = []
     for path in (run_dir / "checkpoints").glob(f"*/pretrained_model/{VALIDATION_FILE}"):
         step = path.parent.parent.name
-        if step.isdigit():  # "last" is a link to one of them
-            curve.append((int(step), json.loads(path.read_text())["validation_loss"]))
+        loss = own_step_loss(path)
+        if step.isdigit() and loss is not None:  # "last" is a link to one of them
+            curve.append((int(step), loss))
     return sorted(curve)
 
 

@@ -14,6 +14,9 @@ class SimFR3Backend:
 
     def __init__(self, control_hz: float, home: np.ndarray, cameras: list[str], height: int, width: int,
                  camera_failure_step: int | None = None):
+        from lerobot_fdp.envs.mujoco_gl import choose_mujoco_gl
+
+        choose_mujoco_gl()  # its cameras render offscreen: EGL on a headless Linux host, before mujoco is imported
         import mujoco
 
         self._mj = mujoco

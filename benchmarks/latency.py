@@ -1,0 +1,205 @@
+"""Chunk latency at batch 1 for few-step samplers and int8 CPU inference, in one interleaved run.
+
+For DP-DiT (FDP's base on every modality), FDP block-wise (conv zero layers) and LeRobot's own
+``diffusion`` policy (UNet), at each sampler setting (``--samplers``, default DDIM 8, DPM-Solver++ 4,
+DPM-Solver++ 2, UniPC 4) and precision (float32; int8: ``--policy.inference_quantization=int8``'s
+``Int8Inference`` for FDP, torch.ao's dynamic int8 of the UNet's Linear layers for LeRobot's policy),
+in the two settings of ``benchmarks/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
+and two 96x96 cameras). Every (model, sampler, precision) cell is timed once per round, rounds
+interleaved, so machine noise hits all cells alike; p50 and p90 over ``--repeats`` rounds.
+
+``CPU ms``: this process's CPU time per chunk (all its threads), which a machine shared with other
+jobs inflates less than the wall time. ``max abs d``: the largest difference of the cell's chunk
+from the same model's float32 DDIM 8 chunk, and of an int8 chunk from the float32 one of the same
+sampler, for the same observation and initial noise (normalised action units). The weights are
+untrained, as in ``speed.py``: an untrained noise prediction defines no consistent denoising path,
+so the first column says little about samplers (``tests/test_samplers.py`` measures them on an exact
+Gaussian noise prediction); the second is int8's numerical effect on these networks. LeRobot's policy takes DPM-Solver++ / UniPC through the same schedulers
+(``lerobot_fdp.policy.samplers``) swapped into its ``noise_scheduler``. Run from the repository root:
+
+    .venv/bin/python -m benchmarks.latency                        # both settings, DiT-S, 7 rounds
+    .venv/bin/python -m benchmarks.latency --settings cameras --models "DP-DiT" "FDP blockwise (conv)"
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.policies.factory import make_pre_post_processors
+from torch import nn
+
+from benchmarks.speed import ACTION, SETTINGS, machine, policy_features, random_batch
+from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.modeling_fdp import FDPPolicy
+from lerobot_fdp.policy.quantization import Int8Inference
+from lerobot_fdp.policy.samplers import make_sampler
+
+MODELS = ("DP-DiT", "FDP blockwise (conv)", "LeRobot diffusion (UNet)")
+REFERENCE = "DP-DiT"
+SAMPLER_SETTINGS = {"ddim8": ("ddim", 8), "dpm4": ("dpm_solver", 4), "dpm2": ("dpm_solver", 2), "unipc4": ("unipc", 4)}
+LABELS = {"ddim8": "DDIM 8", "dpm4": "DPM-Solver++ 4", "dpm2": "DPM-Solver++ 2", "unipc4": "UniPC 4"}
+PRECISIONS = ("fp32", "int8")
+
+
+def placeholder_stats(setting: str) -> dict[str, dict[str, torch.Tensor]]:
+    """Identity-like normalisation statistics of the setting's features (the base checkpoint needs some)."""
+    inputs, outputs = policy_features(setting)
+    stats = {}
+    for key, feature in {**inputs, **outputs}.items():
+        shape = (feature.shape[0], 1, 1) if len(feature.shape) == 3 else feature.shape
+        stats[key] = {"mean": torch.zeros(shape), "std": torch.ones(shape), "min": -torch.ones(shape),
+                      "max": torch.ones(shape)}
+    return stats
+
+
+class Cell:
+    """One model with a switch for each sampler setting and precision."""
+
+    def __init__(self, name: str, model: nn.Module):
+        self.name, self.model = name, model
+        self.is_fdp = isinstance(model, FDPPolicy)
+        if self.is_fdp:
+            scheduler = model.noise_scheduler
+            self.int8 = Int8Inference(model)  # what from_pretrained builds for inference_quantization=int8
+        else:
+            scheduler = model.diffusion.noise_scheduler
+            self.float_unet = model.diffusion.unet
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self.int8_unet = torch.ao.quantization.quantize_dynamic(
+                    copy.deepcopy(self.float_unet), {nn.Linear: torch.ao.quantization.per_channel_dynamic_qconfig}
+                )
+        self.samplers = {key: make_sampler(name, scheduler, steps) for key, (name, steps) in SAMPLER_SETTINGS.items()}
+
+    def select(self, sampler: str, precision: str) -> None:
+        steps = SAMPLER_SETTINGS[sampler][1]
+        if self.is_fdp:
+            self.model.sampler = self.samplers[sampler]
+            self.model.config.num_inference_steps = steps
+            self.model._int8 = self.int8 if precision == "int8" else None
+        else:
+            self.model.diffusion.noise_scheduler = self.samplers[sampler]
+            self.model.diffusion.num_inference_steps = steps
+            self.model.diffusion.unet = self.int8_unet if precision == "int8" else self.float_unet
+
+    @torch.no_grad()
+    def chunk(self, observation: dict[str, torch.Tensor], noise: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
+        """(wall seconds, this process's CPU seconds, the chunk)."""
+        self.model.eval()
+        self.model.reset()
+        start, start_cpu = time.perf_counter(), time.process_time()
+        actions = self.model.predict_action_chunk(observation, noise=noise)
+        return time.perf_counter() - start, time.process_time() - start_cpu, actions
+
+
+def build(setting: str, args, workdir: Path) -> list[Cell]:
+    inputs, outputs = policy_features(setting)
+    _, joint, prioritised = SETTINGS[setting]
+    common = dict(input_features=inputs, output_features=outputs, device="cpu", dim_model=args.dim,
+                  n_layers=args.layers, n_heads=args.heads)
+    torch.manual_seed(0)
+    models = {}
+    if "DP-DiT" in args.models:
+        models["DP-DiT"] = FDPPolicy(FDPConfig(priority=joint, **common))
+    if "FDP blockwise (conv)" in args.models:
+        base = FDPPolicy(FDPConfig(priority=prioritised, **common))
+        base.save_pretrained(workdir / "base")
+        for processor in make_pre_post_processors(base.config, dataset_stats=placeholder_stats(setting)):
+            processor.save_pretrained(workdir / "base")
+        residual = {k: v for k, v in common.items() if k not in ("dim_model", "n_layers", "n_heads")}
+        config = FDPConfig(priority=prioritised, phase="residual", composition="blockwise", zero_layer="conv",
+                           base_path=str(workdir / "base"), **residual)
+        models["FDP blockwise (conv)"] = FDPPolicy(config)
+    if "LeRobot diffusion (UNet)" in args.models:
+        diffusion = DiffusionConfig(input_features=inputs, output_features=outputs, horizon=16, n_action_steps=8,
+                                    noise_scheduler_type="DDIM", num_inference_steps=8, pretrained_backbone_weights=None,
+                                    use_group_norm=True, crop_shape=None, device="cpu")
+        models["LeRobot diffusion (UNet)"] = DiffusionPolicy(diffusion)
+    return [Cell(name, model.eval()) for name, model in models.items()]
+
+
+def percentile(values: list[float], q: float) -> float:
+    return statistics.quantiles(values, n=100, method="inclusive")[q - 1] if len(values) > 1 else values[0]
+
+
+def measure(setting: str, args, workdir: Path) -> str:
+    cells = build(setting, args, workdir)
+    observation = random_batch(setting, 1, "cpu", with_action=False)
+    noise = torch.randn(1, 16, ACTION, generator=torch.Generator().manual_seed(0))
+    keys = [(cell, sampler, precision) for cell in cells for sampler in args.samplers for precision in args.precisions]
+    deviation, int8_deviation = {}, {}
+    for cell in cells:  # warm-up, and each cell's chunk from the same noise against float32 DDIM 8
+        cell.select("ddim8", "fp32")
+        *_, reference = cell.chunk(observation, noise.clone())
+        for sampler in args.samplers:
+            chunks = {}
+            for precision in args.precisions:
+                cell.select(sampler, precision)
+                *_, chunks[precision] = cell.chunk(observation, noise.clone())
+                deviation[cell.name, sampler, precision] = float((chunks[precision] - reference).abs().max())
+            if {"fp32", "int8"} <= chunks.keys():
+                int8_deviation[cell.name, sampler] = float((chunks["int8"] - chunks["fp32"]).abs().max())
+    times = {(cell.name, sampler, precision): [] for cell, sampler, precision in keys}
+    cpu_times = {key: [] for key in times}
+    for _ in range(args.repeats):
+        for cell, sampler, precision in keys:
+            cell.select(sampler, precision)
+            seconds, cpu_seconds, _ = cell.chunk(observation, None)
+            times[cell.name, sampler, precision].append(seconds)
+            cpu_times[cell.name, sampler, precision].append(cpu_seconds)
+    p50 = {key: statistics.median(values) * 1000 for key, values in times.items()}
+    p90 = {key: percentile(values, 90) * 1000 for key, values in times.items()}
+    cpu = {key: statistics.median(values) * 1000 for key, values in cpu_times.items()}
+    lines = [
+        f"### {setting}: {', '.join(SETTINGS[setting][0])}",
+        "",
+        "| model | sampler | precision | p50 ms | p90 ms | CPU ms (p50) | p50 / DP-DiT (same setting) "
+        "| p50 / own fp32 DDIM 8 | max abs d to fp32 DDIM 8 | max abs d int8 to fp32 (same sampler) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    names = [cell.name for cell in cells]
+    for name in names:
+        for sampler in args.samplers:
+            for precision in args.precisions:
+                key = (name, sampler, precision)
+                ratio = f"{p50[key] / p50[REFERENCE, sampler, precision]:.2f}x" if REFERENCE in names else "-"
+                own = p50.get((name, "ddim8", "fp32"))
+                speedup = f"{p50[key] / own:.2f}x" if own else "-"
+                quantised = int8_deviation.get((name, sampler)) if precision == "int8" else None
+                lines.append(f"| {name} | {LABELS[sampler]} | {precision} | {p50[key]:.0f} | {p90[key]:.0f} | {cpu[key]:.0f} | {ratio} | "
+                             f"{speedup} | {deviation[key]:.3f} | {'-' if quantised is None else f'{quantised:.3f}'} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    parser.add_argument("--samplers", nargs="+", default=list(SAMPLER_SETTINGS), choices=list(SAMPLER_SETTINGS))
+    parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=list(PRECISIONS))
+    parser.add_argument("--dim", type=int, default=384)
+    parser.add_argument("--layers", type=int, default=12)
+    parser.add_argument("--heads", type=int, default=6)
+    parser.add_argument("--repeats", type=int, default=7, help="interleaved rounds (p50 and p90 over them)")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"# {machine('cpu')}; DiT {args.layers}x{args.dim} ({args.heads} heads); chunk latency at batch 1; "
+          f"{args.repeats} interleaved rounds\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        for setting in args.settings:
+            print(measure(setting, args, Path(tmp) / setting), "\n", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,152 @@
+"""Int8 inference on a CPU (``--policy.inference_quantization=int8``).
+
+At batch 1, sampling a chunk is bound by reading the denoising networks' weights from memory once
+per denoising step. ``Int8Inference`` holds int8 copies of those networks' ``nn.Linear`` layers
+(torch.ao dynamic quantisation: int8 weights with one scale per output channel, activations
+quantised per call, fbgemm/onednn kernels) and swaps them in for the duration of one chunk's
+sampling (``swapped``). Measured here, dynamic int8 ran a DiT-S-shaped Linear stack 3-4x faster
+than float32 at 6-16 rows, while weight-only int8 (``torch._weight_int8pack_mm``) was 8x slower
+than float32 on this CPU, so dynamic quantisation is the one used.
+
+The float32 weights stay the policy's parameters: ``state_dict``, ``save_pretrained``, training and
+the EMA never see int8, and nothing is quantised outside sampling. The int8 copies are rebuilt when
+the float32 weights change (an optimizer step, ``load_state_dict``, ``.to()``, the EMA swap), so they
+never go stale. Quantised: every Linear the denoising loop runs (the DiTs' blocks, final layers,
+action embeddings and AdaLN modulations; the block-wise residual's blocks, action embedding and
+zero layers); not the observation encoders, the block-wise tokenizer or the conditioning
+embedding, which run once per chunk and gain nothing from it, nor the small timestep MLPs
+(``FLOAT32_MODULES``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import warnings
+from contextlib import contextmanager
+
+import torch
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+QUANTIZATIONS = ("none", "int8")
+# Submodules whose Linears stay float32: those run once per chunk, not once per denoising step (the
+# observation encoders, the block-wise tokenizer, the conditioning embedding), and the timestep MLPs
+# (two D x D layers, which read their weight's dtype; the base's run once per chunk too).
+FLOAT32_MODULES = ("encoder", "tokenizer", "cond_embed", "time_embed")
+
+
+def check_int8_settings(device: str | None, dtype: str, compile_model: bool) -> None:
+    """What the config alone can tell: int8 runs on a CPU, in float32, eagerly."""
+    device_type = torch.device(device).type if device else "cpu"
+    if device_type != "cpu":
+        raise ValueError(
+            f"--policy.inference_quantization=int8 runs on a CPU only (--policy.device={device}); "
+            "use --policy.inference_quantization=none on a GPU."
+        )
+    if dtype != "float32":
+        raise ValueError(
+            f"--policy.inference_quantization=int8 runs with --policy.dtype=float32 (got {dtype}); "
+            "int8 takes the place of reduced precision."
+        )
+    if compile_model:
+        raise ValueError(
+            "--policy.inference_quantization=int8 runs eagerly; set --policy.compile_model=false "
+            "(or --policy.inference_quantization=none)."
+        )
+
+
+def check_int8_kernels() -> None:
+    """Raise naming the flag where this PyTorch build has no int8 CPU kernels."""
+    engine = torch.backends.quantized.engine
+    if engine == "none" or engine not in torch.backends.quantized.supported_engines:
+        raise ValueError(
+            f"--policy.inference_quantization=int8 needs PyTorch's quantized CPU kernels, but its engine is "
+            f"'{engine}' (supported here: {torch.backends.quantized.supported_engines}); "
+            "use --policy.inference_quantization=none."
+        )
+    try:
+        _int8_linear(nn.Linear(8, 8))(torch.zeros(1, 8))
+    except (RuntimeError, NotImplementedError) as error:
+        raise ValueError(
+            f"--policy.inference_quantization=int8: PyTorch's int8 Linear kernel does not run here ({error}); "
+            "use --policy.inference_quantization=none."
+        ) from error
+
+
+def _int8_linear(linear: nn.Linear) -> nn.Module:
+    """A dynamically quantised copy of ``linear`` (int8 weights, per-output-channel scales)."""
+    from torch.ao.nn.quantized.dynamic import Linear as DynamicInt8Linear
+    from torch.ao.quantization import per_channel_dynamic_qconfig
+
+    float_linear = copy.copy(linear)  # shares the weights; the qconfig goes on the copy only
+    float_linear.qconfig = per_channel_dynamic_qconfig
+    with warnings.catch_warnings():  # torch.ao's eager quantisation announces its move to torchao
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return DynamicInt8Linear.from_float(float_linear)
+
+
+def denoising_linears(policy: nn.Module) -> dict[str, nn.Linear]:
+    """{qualified name: Linear} of every Linear the denoising loop runs (see the module docstring)."""
+    return {
+        name: module
+        for name, module in policy.named_modules()
+        if type(module) is nn.Linear and not set(name.split(".")) & set(FLOAT32_MODULES)
+    }
+
+
+class Int8Inference:
+    """Int8 copies of a policy's denoising Linears, swapped in while it samples. Built for a policy
+    loaded for inference (``FDPPolicy.from_pretrained``); raises before any episode where this CPU
+    cannot run int8."""
+
+    def __init__(self, policy: nn.Module):
+        device = next(policy.parameters()).device
+        check_int8_settings(str(device), policy.config.dtype, policy.config.compile_model)
+        check_int8_kernels()
+        self._fingerprint = None
+        self._int8: dict[str, nn.Module] = {}
+        self._refresh(policy)
+        logger.info(
+            "FDP: int8 inference (--policy.inference_quantization=int8): %d Linear layers of the denoising "
+            "networks run with int8 weights (torch.ao dynamic quantisation, per output channel).",
+            len(self._int8),
+        )
+
+    @staticmethod
+    def _state(policy: nn.Module, linears: dict[str, nn.Linear]) -> tuple:
+        """What identifies the float32 weights: each tensor's storage and in-place version, and which of
+        the EMA or the trained weights are in (diffusers' EMA swaps them through ``.data``)."""
+        tensors = [t for linear in linears.values() for t in (linear.weight, linear.bias) if t is not None]
+        return getattr(policy, "_ema_active", None), tuple((t.data_ptr(), t._version) for t in tensors)
+
+    def _refresh(self, policy: nn.Module) -> None:
+        linears = denoising_linears(policy)
+        state = self._state(policy, linears)
+        if state != self._fingerprint:
+            with torch.no_grad():
+                self._int8 = {name: _int8_linear(linear) for name, linear in linears.items()}
+            self._fingerprint = state
+
+    @property
+    def modules(self) -> dict[str, nn.Module]:
+        """{qualified name: int8 Linear} as last built."""
+        return dict(self._int8)
+
+    @contextmanager
+    def swapped(self, policy: nn.Module):
+        """Within the block, ``policy``'s denoising Linears are their int8 copies (rebuilt first if
+        the float32 weights changed); restored on exit."""
+        self._refresh(policy)
+        originals = []
+        try:
+            for name, int8 in self._int8.items():
+                parent_name, _, child = name.rpartition(".")
+                parent = policy.get_submodule(parent_name)
+                originals.append((parent, child, parent._modules[child]))
+                parent._modules[child] = int8
+            yield
+        finally:
+            for parent, child, original in reversed(originals):
+                parent._modules[child] = original

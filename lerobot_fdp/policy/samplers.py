@@ -1,0 +1,136 @@
+"""The sampler of a chunk (``--policy.sampler``): DDIM, DPM-Solver++ or UniPC over the same trained model.
+
+Training is unchanged (DDPM, epsilon prediction); any of these samplers integrates the same noise
+prediction. ``ddim`` is the scheduler FDP has always used (``DDIMScheduler.from_config`` of the training
+scheduler, ``set_timesteps(num_inference_steps)``), called as before. ``dpm_solver`` (DPM-Solver++ 2M,
+Lu et al. 2022) and ``unipc`` (UniPC-bh2, Zhao et al. 2023) are diffusers' multistep schedulers,
+which reach DDIM's quality in fewer steps; three small additions fit them to FDP's sampling loop:
+
+- timesteps from the last timestep with some signal left down to 0 (``chunk_timesteps``);
+- a multistep scheduler keeps a history of its last predictions; it restarts whenever it is given a
+  chunk's first timestep, so that the same object samples chunk after chunk (``policy.sampler.step``
+  in a plain loop over ``policy.sampler.timesteps``, as for DDIM);
+- DDIM clips each step's predicted clean chunk ``x0`` to ``clip_sample_range`` (the training
+  scheduler's ``clip_sample``); the multistep schedulers have no such option (only dynamic
+  thresholding, which rescales), so their noise prediction is replaced by the one whose ``x0`` is
+  clipped: ``eps = (x_t - sqrt(a_t) clip(x0)) / sqrt(1 - a_t)``, the same rewrite DDIM makes.
+
+Both predict ``x0`` with ``a_t = alphas_cumprod[t]`` and end on ``x0`` (``final_sigmas_type="zero"``),
+so real-time chunking's inpainting (``chunk_inpainting``, which rewrites the noise prediction the
+same way) works with every sampler, and the committed actions equal the previous chunk's left-over.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler, UniPCMultistepScheduler
+from torch import Tensor
+
+SAMPLERS = ("ddim", "dpm_solver", "unipc")
+# The multistep samplers start at the last timestep with at least this much signal (chunk_timesteps).
+MIN_ALPHA_CUMPROD = 0.02
+
+
+def clipped_noise(eps: Tensor, x: Tensor, alpha_cumprod: Tensor, clip_range: float) -> Tensor:
+    """The noise prediction whose implied clean chunk is clipped to ``[-clip_range, clip_range]``.
+    eps, x: (B, H, A); alpha_cumprod: the step's scalar cumulative alpha."""
+    sqrt_alpha, sqrt_one_minus = alpha_cumprod.sqrt(), (1 - alpha_cumprod).sqrt()
+    x0 = ((x - sqrt_one_minus * eps) / sqrt_alpha).clamp(-clip_range, clip_range)  # (B, H, A)
+    return (x - sqrt_alpha * x0) / sqrt_one_minus  # (B, H, A)
+
+
+def chunk_timesteps(alphas_cumprod: Tensor, num_inference_steps: int) -> np.ndarray:
+    """The multistep samplers' timesteps, (n,) decreasing to 0 from ``t_max``, the last training
+    timestep whose ``alphas_cumprod`` is at least ``MIN_ALPHA_CUMPROD`` (``T - 1`` for more steps
+    than that leaves): time-quadratic (``t_max (1 - i / (n - 1))^2``, DPM-Solver's
+    ``time_quadratic`` skip type) while its rounded steps are distinct (n <= 14 for FDP's schedule),
+    else evenly spaced.
+
+    The last network call is at ``t = 0`` and the last step goes from there to ``x0``; diffusers'
+    spacings stop at ``t >= T / n`` and return that step's ``x0`` estimate, a posterior mean, instead.
+    The first is ``t_max`` (89 of FDP's 100-step cosine schedule), not ``T - 1``: there
+    (``alphas_cumprod`` 2.4e-7) the ``x0`` estimate multiplies the network's noise error by 2000, and
+    the multistep solvers carry that estimate into every later step. On a Gaussian target
+    (``tests/test_samplers.py``), the largest difference from the exact 100-step DDIM chunk at 4 / 8
+    DPM-Solver++ steps, with an exact noise prediction / with an error of 0.01 added to it, was
+    0.45 / 0.24 and 0.43 / 0.23 with diffusers' ``linspace`` spacing; 0.06 / 0.05 and 0.23 / 0.15
+    time-quadratic from ``T - 1``; 0.03 / 0.07 and 0.03 / 0.06 from ``t_max`` (DDIM as FDP runs it:
+    0.33 / 0.18 either way)."""
+    alphas_cumprod, n = np.asarray(alphas_cumprod.double()), num_inference_steps
+    t_max = int(np.flatnonzero(alphas_cumprod >= MIN_ALPHA_CUMPROD).max())
+    if n > t_max + 1:  # more steps than timesteps from t_max: every one from T - 1 on
+        t_max = len(alphas_cumprod) - 1
+    quadratic = np.round(t_max * np.linspace(1, 0, n) ** 2).astype(np.int64)
+    if n == 1 or np.all(np.diff(quadratic) < 0):
+        return quadratic
+    return np.linspace(t_max, 0, n).round().astype(np.int64)
+
+
+class _ChunkSampling:
+    """What a diffusers multistep scheduler needs to sample chunks like DDIM: ``chunk_timesteps``, a
+    restart at the first one, and ``x0`` clipped (``clip_range``; None: no clipping)."""
+
+    clip_range: float | None = None
+
+    def set_timesteps(self, num_inference_steps: int, device=None, **kwargs) -> None:
+        """diffusers' own reset, then ``chunk_timesteps``."""
+        super().set_timesteps(num_inference_steps, device=device, **kwargs)
+        timesteps = chunk_timesteps(self.alphas_cumprod, num_inference_steps)
+        alphas_cumprod = self.alphas_cumprod.double().numpy()[timesteps]
+        sigmas = np.append(((1 - alphas_cumprod) / alphas_cumprod) ** 0.5, 0.0)  # the last step lands on x0
+        self.sigmas = torch.from_numpy(sigmas).to(torch.float32)
+        self.timesteps = torch.from_numpy(timesteps).to(device=device)
+        self.num_inference_steps = len(timesteps)
+
+    def step(self, model_output: Tensor, timestep, sample: Tensor, *args, **kwargs):
+        kwargs.pop("generator", None)  # both are deterministic (LeRobot's diffusion passes one; UniPC takes none)
+        if int(timestep) == int(self.timesteps[0]):  # a new chunk: forget the previous one's history
+            self.set_timesteps(self.num_inference_steps)
+        if self.clip_range is not None:
+            alpha_cumprod = self.alphas_cumprod[int(timestep)].to(device=sample.device, dtype=sample.dtype)
+            model_output = clipped_noise(model_output, sample, alpha_cumprod, self.clip_range)
+        return super().step(model_output, timestep, sample, *args, **kwargs)
+
+
+class DPMSolverChunkScheduler(_ChunkSampling, DPMSolverMultistepScheduler):
+    """DPM-Solver++ (2M, multistep) sampling one chunk per timestep sweep (``_ChunkSampling``)."""
+
+
+class UniPCChunkScheduler(_ChunkSampling, UniPCMultistepScheduler):
+    """UniPC (bh2 predictor-corrector) sampling one chunk per timestep sweep (``_ChunkSampling``)."""
+
+
+def make_sampler(sampler: str, noise_scheduler: DDPMScheduler, num_inference_steps: int):
+    """The scheduler that samples a chunk in ``num_inference_steps`` steps over ``noise_scheduler``'s
+    (the training DDPM's) noise schedule. ``ddim``: exactly FDP's DDIM scheduler as before."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"--policy.sampler='{sampler}' is not one of {', '.join(SAMPLERS)}.")
+    train_steps = noise_scheduler.config.num_train_timesteps
+    if not 1 <= num_inference_steps <= train_steps:
+        raise ValueError(
+            f"--policy.num_inference_steps={num_inference_steps} must be in [1, num_train_timesteps={train_steps}]."
+        )
+    if sampler == "ddim":
+        scheduler = DDIMScheduler.from_config(noise_scheduler.config)
+        scheduler.set_timesteps(num_inference_steps)
+        return scheduler
+    config = noise_scheduler.config
+    common = {
+        "num_train_timesteps": train_steps,
+        "beta_start": config.beta_start,
+        "beta_end": config.beta_end,
+        "beta_schedule": config.beta_schedule,
+        "prediction_type": config.prediction_type,
+        "solver_order": 2,
+        "lower_order_final": True,  # first order on the last steps: stable in few steps
+        "final_sigmas_type": "zero",  # the last step lands on x0
+    }
+    if sampler == "dpm_solver":
+        scheduler = DPMSolverChunkScheduler(algorithm_type="dpmsolver++", **common)
+    else:
+        scheduler = UniPCChunkScheduler(predict_x0=True, solver_type="bh2", **common)
+    scheduler.clip_range = float(config.clip_sample_range) if config.clip_sample else None
+    scheduler.set_timesteps(num_inference_steps)
+    return scheduler
+
