@@ -11,6 +11,23 @@ from pathlib import Path
 
 TESTED_LEROBOT_VERSION = "0.6.1"
 CONFIG_NAME = "config.json"  # what PreTrainedPolicy.save_pretrained writes next to the weights
+ASYNC_EXTRA_HINT = "pip install 'lerobot_policy_fdp[async]'"
+
+
+def start_async_command(program: str) -> None:
+    """What both commands do first: exit naming the problem on another LeRobot or without LeRobot's async
+    extra, then register the installed plugins (the ``fdp`` policy, the ``fr3`` robot, ...)."""
+    try:
+        check_lerobot_version(program)
+    except RuntimeError as e:
+        raise SystemExit(f"{program}: {e}") from None
+    try:
+        import grpc  # noqa: F401
+    except ImportError:
+        raise SystemExit(f"{program} needs LeRobot's async extra (grpcio, protobuf): {ASYNC_EXTRA_HINT}") from None
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
 
 
 def check_lerobot_version(program: str, installed: str | None = None) -> None:

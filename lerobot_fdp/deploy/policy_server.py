@@ -15,10 +15,9 @@ from __future__ import annotations
 
 import contextlib
 
-from lerobot_fdp.deploy.checks import check_lerobot_version
+from lerobot_fdp.deploy.checks import start_async_command
 
 PROGRAM = "lerobot-fdp-policy-server"
-ASYNC_EXTRA_HINT = "pip install 'lerobot_policy_fdp[async]'"
 
 
 @contextlib.contextmanager
@@ -43,17 +42,7 @@ def fdp_admitted():
 
 
 def main() -> None:
-    try:
-        check_lerobot_version(PROGRAM)
-    except RuntimeError as e:
-        raise SystemExit(f"{PROGRAM}: {e}") from None
-    try:
-        import grpc  # noqa: F401
-    except ImportError:
-        raise SystemExit(f"{PROGRAM} needs LeRobot's async extra (grpcio, protobuf): {ASYNC_EXTRA_HINT}") from None
-    from lerobot.utils.import_utils import register_third_party_plugins
-
-    register_third_party_plugins()
+    start_async_command(PROGRAM)
     with fdp_admitted() as lerobot_server:
         lerobot_server.serve()
 

@@ -34,10 +34,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from lerobot_fdp.deploy.checks import check_lerobot_version
+from lerobot_fdp.deploy.checks import start_async_command
 
 PROGRAM = "lerobot-fdp-robot-client"
-ASYNC_EXTRA_HINT = "pip install 'lerobot_policy_fdp[async]'"
 DEFAULT_SERVER_TIMEOUT_S = 2.0  # with --server_timeout_s unset: max(this, MIN_CONTROL_PERIODS control periods)
 MIN_CONTROL_PERIODS = 3
 # Until the first chunk arrives the bound is max(this, --server_timeout_s): the server's first inference
@@ -222,18 +221,9 @@ def run(cfg, client_class) -> int:
 
 
 def main() -> None:
-    try:
-        check_lerobot_version(PROGRAM)
-    except RuntimeError as e:
-        raise SystemExit(f"{PROGRAM}: {e}") from None
-    try:
-        import draccus
-        import grpc  # noqa: F401
-    except ImportError:
-        raise SystemExit(f"{PROGRAM} needs LeRobot's async extra (grpcio, protobuf): {ASYNC_EXTRA_HINT}") from None
-    from lerobot.utils.import_utils import register_third_party_plugins
+    start_async_command(PROGRAM)
+    import draccus
 
-    register_third_party_plugins()
     config_class, client_class = make_client_classes()
     try:
         cfg = draccus.parse(config_class=config_class)  # as LeRobot's draccus.wrap'ed async_client parses
