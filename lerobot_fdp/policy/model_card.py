@@ -14,6 +14,8 @@ _COMPOSITION = {
     "poco": "PoCo-style: independently trained full-conditional DiT added with weight poco_weight",
 }
 
+SAMPLER_NAMES = {"ddim": "DDIM", "dpm_solver": "DPM-Solver++", "unipc": "UniPC"}  # --policy.sampler
+
 
 def _levels(config) -> list[str]:
     """One line per level of a residual-phase checkpoint: the base, the frozen residual levels, the top."""
@@ -70,7 +72,8 @@ def build_model_card(config, dataset_repo_id: str | None, license: str | None = 
         ]
     lines += [
         f"- **Backbone:** DiT, {config.n_layers} layers, {config.n_heads} heads, width {config.dim_model}; "
-        f"DDPM {config.num_train_timesteps} train steps, DDIM {config.num_inference_steps} sampling steps",
+        f"DDPM {config.num_train_timesteps} train steps, {SAMPLER_NAMES[config.sampler]} {config.num_inference_steps} "
+        f"sampling steps" + (", int8 inference" if config.inference_quantization == "int8" else ""),
         f"- **Horizons:** {config.n_obs_steps} observation steps, {config.horizon}-step chunks, "
         f"{config.n_action_steps} executed",
         f"- **Dataset:** `{dataset_repo_id}`",

@@ -49,7 +49,8 @@ TRAINING_STATE_FORMAT = "1"
 
 class FDPPolicy(PreTrainedPolicy):
     """Base DiT ``eps_theta(x_t, y^{1:k}, t)`` plus, in the residual phase, a residual
-    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled by DDIM on their sum.
+    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled on their sum (DDIM by default,
+    ``--policy.sampler``).
 
     With a chained priority (``a>b>c``) the residual phase holds one residual per group after the
     first: ``frozen_residuals`` (levels 1 .. n-2, each on the groups up to its own, trained by
