@@ -2,9 +2,10 @@
 
 Importing this package registers the ``fdp`` policy config, the project's env types
 (``adroit``, ``fdp_metaworld``), the ``fr3`` robot and its teleoperators with LeRobot's registries, and
-nothing else: it changes no environment variable, no RNG state and none of LeRobot's code, so a user
-training another policy with the plugin installed sees LeRobot unchanged. The two data-path fixes
-(:mod:`lerobot_fdp.datasets`) are installed when an ``FDPConfig`` is constructed, i.e. for FDP runs;
+nothing else: it sets no environment variable of its own (the LeRobot modules it imports set those every
+LeRobot CLI has set before it imports plugins: ``docs/lerobot-fixes.md``), no RNG state and none of
+LeRobot's code, so a user training another policy with the plugin installed sees LeRobot unchanged.
+The two data-path fixes (:mod:`lerobot_fdp.datasets`) are installed when an ``FDPConfig`` is constructed, i.e. for FDP runs;
 the MuJoCo renderer is chosen where the project's env types build MuJoCo (``docs/lerobot-fixes.md``).
 """
 

@@ -1,5 +1,6 @@
 """Installing the plugin changes nothing for a LeRobot user who trains another policy: ``import lerobot_fdp``
-(which LeRobot's CLIs do for every installed ``lerobot_policy_*``) sets no environment variable, imports no
+(which LeRobot's CLIs do for every installed ``lerobot_policy_*``) sets no environment variable beyond those
+the CLI's own LeRobot imports set before (``docs/lerobot-fixes.md``), imports no
 simulator and leaves LeRobot's data path alone; only a run that trains an FDP policy gets the fixes of
 ``lerobot_fdp.datasets`` (``tests/test_delta_query.py``, ``tests/test_resume_epoch.py``, ``tests/test_resume.py``)."""
 
@@ -43,6 +44,24 @@ print(json.dumps({
 import lerobot_fdp.envs.rendering  # where the project's env types build MuJoCo: the renderer is chosen
 print(json.dumps(os.environ.get("MUJOCO_GL")))
 """
+
+
+@pytest.mark.slow  # a fresh interpreter
+def test_in_a_cli_that_imports_no_policy_the_plugin_adds_only_gymnasiums_pygame_variable():
+    """``lerobot-teleoperate`` imports none of LeRobot's policies; its own imports have set cv2's and torch's
+    variables before plugin discovery, so importing the plugin there adds only gymnasium's
+    ``PYGAME_HIDE_SUPPORT_PROMPT``: registering env types imports LeRobot's ``lerobot.envs.configs``,
+    which imports gymnasium, whose ``__init__`` sets it (teleoperate imports no gymnasium)."""
+    code = (
+        "import json, os\n"
+        "import lerobot.scripts.lerobot_teleoperate\n"
+        "environ = dict(os.environ)\n"
+        "import lerobot_policy_fdp\n"
+        "print(json.dumps(sorted(k for k in set(environ) | set(os.environ) if environ.get(k) != os.environ.get(k))))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == ["PYGAME_HIDE_SUPPORT_PROMPT"]
 
 
 @pytest.mark.slow  # a fresh interpreter

@@ -43,14 +43,13 @@ class ValidationLoss:
     """The losses of one evaluation round (eval-mode ``forward`` calls), per held-out frame; closing
     the round gathers them from every process (a collective: every rank closes the round), counts a
     frame seen twice (accelerate's padding) once, and averages. ``history``: {training step: loss} of
-    every closed round; ``last`` and ``last_step``: the newest."""
+    every closed round; ``last``: the newest round's loss."""
 
     def __init__(self):
         self._losses: dict[FrameKey, float] = {}
         self._count = 0
         self.history: dict[int, float] = {}
         self.last: float | None = None
-        self.last_step: int | None = None
 
     def add(self, losses: Tensor, keys: list[tuple[int, int]] | None = None) -> None:
         """``losses``: (B,) per-sample losses of one batch; ``keys``: its frames (``frame_keys``)."""
@@ -80,7 +79,6 @@ class ValidationLoss:
                 for key, value in part.items():
                     losses.setdefault(key, value)
         self.last = math.fsum(losses.values()) / len(losses)  # exactly rounded: independent of the order
-        self.last_step = step
         if step is not None:
             self.history[step] = self.last
         self._losses, self._count = {}, 0
