@@ -137,7 +137,7 @@ def test_another_lerobot_release_keeps_lerobots_method_and_says_so_once(monkeypa
     import lerobot
     from lerobot.datasets.dataset_reader import DatasetReader
 
-    from lerobot_fdp.datasets import lerobot_version
+    from lerobot_fdp import lerobot_version
 
     monkeypatch.setattr(lerobot, "__version__", "0.7.0")
     monkeypatch.setattr(lerobot_version, "_warned", set())

@@ -16,7 +16,7 @@ every process and DataLoader worker on 1M frames (three keys), where the view re
 0.3-1.4 ms, no slower than LeRobot's own query (1.9-6.1 ms; two runs of ``benchmarks/delta_query_cache.py``
 on a shared 2-core machine). Installed for runs that train an FDP policy (when an ``FDPConfig`` is
 constructed, which ``lerobot-train`` does before it builds the dataset), never by ``import lerobot_fdp``
-alone, and only on LeRobot 0.6.1 (:mod:`lerobot_fdp.datasets.lerobot_version`); set
+alone, and only on LeRobot 0.6.1 (:mod:`lerobot_fdp.lerobot_version`); set
 ``LEROBOT_FDP_LEROBOT_DELTA_QUERY=0`` to keep LeRobot's own method. ``docs/lerobot-fixes.md``.
 """
 
@@ -27,7 +27,7 @@ import os
 import torch
 from lerobot.datasets.dataset_reader import DatasetReader
 
-from lerobot_fdp.datasets.lerobot_version import fixes_apply
+from lerobot_fdp.lerobot_version import fixes_apply
 
 ENV_SWITCH = "LEROBOT_FDP_LEROBOT_DELTA_QUERY"
 _lerobot_query_hf_dataset = DatasetReader._query_hf_dataset

@@ -25,7 +25,7 @@ import os
 
 from lerobot.datasets.sampler import EpisodeAwareSampler
 
-from lerobot_fdp.datasets.lerobot_version import fixes_apply
+from lerobot_fdp.lerobot_version import fixes_apply
 
 ENV_SWITCH = "LEROBOT_FDP_LEROBOT_RESUME_EPOCH"
 _lerobot_load_state_dict = EpisodeAwareSampler.load_state_dict

@@ -9,7 +9,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-TESTED_LEROBOT_VERSION = "0.6.1"
+from lerobot_fdp.lerobot_version import TESTED_LEROBOT_VERSION
+
 CONFIG_NAME = "config.json"  # what PreTrainedPolicy.save_pretrained writes next to the weights
 ASYNC_EXTRA_HINT = "pip install 'lerobot_policy_fdp[async]'"
 
