@@ -57,6 +57,30 @@ def paired_difference(
     }
 
 
+def paired_episodes(
+    method: list[float], baseline: list[float], resamples: int = RESAMPLES, rng_seed: int = 0
+) -> dict:
+    """The per-episode paired bootstrap: ``method`` and ``baseline`` are one value per test episode (1.0 or 0.0
+    for success, or a reward), in the same episode (env seed) order. The episodes are resampled *jointly*, so
+    an episode both policies solve (or both fail) adds no spread; the interval is the 2.5 and 97.5 percentiles
+    of the resampled mean difference, x 100 (points). Returns ``mean``, ``ci`` and ``discordant`` (the
+    episodes whose values differ).
+
+    >>> result = paired_episodes([1, 1, 0, 1], [1, 0, 0, 1])
+    >>> result["mean"], result["discordant"]
+    (25.0, 1)
+    """
+    a, b = np.asarray(method, dtype=float), np.asarray(baseline, dtype=float)
+    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+        raise ValueError(f"expected one value per episode for both, in the same order; got {a.shape} and {b.shape}")
+    difference = a - b
+    drawn = np.random.default_rng(rng_seed).integers(a.size, size=(resamples, a.size))
+    boot = 100 * difference[drawn].mean(axis=1)
+    low, high = np.round(np.percentile(boot, [2.5, 97.5]), 9)  # back onto the lattice, as paired_difference does
+    return {"mean": float(np.round(100 * difference.mean(), 9)), "ci": (float(low), float(high)),
+            "discordant": int(np.count_nonzero(difference))}
+
+
 def format_points(value: float) -> str:
     """Success points as the tables print them: signed, one decimal. A value that one decimal would
     round to 0 keeps its side of 0 (two significant digits), so an interval end reads as its verdict

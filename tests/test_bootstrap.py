@@ -92,3 +92,19 @@ def test_report_pairs_each_method_with_dp_dit_and_adapted_ones_with_adapted_dp_d
 def test_the_module_examples_print_what_they_say():
     failed, attempted = doctest.testmod(benchmarks.bootstrap)
     assert attempted >= 5 and failed == 0
+
+
+def test_the_per_episode_bootstrap_pairs_the_episodes():
+    """Identical outcomes give a point interval at 0 (pairing removes the shared episodes' spread), which the
+    per-cell bootstrap does not; one discordant episode in 50 moves the mean by 2 points."""
+    from benchmarks.bootstrap import paired_episodes
+
+    outcomes = [1.0] * 20 + [0.0] * 30
+    same = paired_episodes(outcomes, outcomes)
+    assert same["mean"] == 0.0 and same["ci"] == (0.0, 0.0) and same["discordant"] == 0
+    unpaired = paired_difference({0: (40.0, 50)}, {0: (40.0, 50)})
+    assert unpaired["ci"][0] < -10 and unpaired["ci"][1] > 10
+    one_more = paired_episodes([*outcomes[:49], 1.0], outcomes)
+    assert one_more["mean"] == 2.0 and one_more["discordant"] == 1 and one_more["ci"][0] == 0.0
+    with pytest.raises(ValueError, match="one value per episode"):
+        paired_episodes([1.0, 0.0], [1.0])
