@@ -3,6 +3,7 @@
     python -m benchmarks.experts_success --env adroit --task door --episodes 50 [--seed 0] [-v]
     python -m benchmarks.experts_success --env metaworld --task all --episodes 20   # all 50 v3 tasks
     python -m benchmarks.experts_success --env metaworld --task push-v3 --placement wide
+    python -m benchmarks.experts_success --env pusht --task PushT-v0 --episodes 100  # LeRobot's env, 300 steps
 """
 
 from __future__ import annotations
@@ -43,23 +44,29 @@ def main() -> None:
 def success_rate(args: argparse.Namespace, task: str) -> float:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if args.env == "adroit":
-            from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
+        if args.env == "pusht":  # gym-pusht as LeRobot's --env.type=pusht makes it: 300 steps
+            import gymnasium as gym
+            import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
+
+            env = gym.make(f"gym_pusht/{task}", obs_type="state", max_episode_steps=300)
         else:
-            from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
-        env = Env(task=task, max_episode_steps=SUITES[args.env][3], placement=args.placement)
+            if args.env == "adroit":
+                from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
+            else:
+                from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
+            env = Env(task=task, max_episode_steps=SUITES[args.env][3], placement=args.placement)
     expert = make_expert(args.env, task)
     n_ok, t0 = 0, time.time()
     for seed in range(args.seed, args.seed + args.episodes):
         env.reset(seed=seed)
-        expert.reset(env, np.random.default_rng([seed, 12345]))  # as lerobot_fdp.scripts.record.rollout
+        expert.reset(env.unwrapped, np.random.default_rng([seed, 12345]))  # as lerobot_fdp.scripts.record.rollout
         while True:
-            _, _, terminated, truncated, info = env.step(expert.act(env))
+            _, _, terminated, truncated, info = env.step(expert.act(env.unwrapped))
             if terminated or truncated:
                 break
         n_ok += bool(info["is_success"])
         if args.verbose:
-            extra = expert.debug(env) if hasattr(expert, "debug") else ""
+            extra = expert.debug(env.unwrapped) if hasattr(expert, "debug") else ""
             print(f"seed {seed}: success={info['is_success']} {extra}", flush=True)
     dt = time.time() - t0
     print(f"{args.env}/{task} ({args.placement} placement): success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "

@@ -113,8 +113,8 @@ class Budget:
 
 @dataclass
 class Task:
-    env: str  # "adroit" | "metaworld"
-    name: str  # "door", "push-v3", ...
+    env: str  # "adroit" | "metaworld" (the project's env types) | "pusht" (LeRobot's own, at its defaults)
+    name: str  # "door", "push-v3", "PushT-v0", ...
     cameras: str = ""
     image_size: int = 64
     priorities: tuple[str, ...] = ("prop>env-state", "env-state>prop")
@@ -124,14 +124,29 @@ class Task:
     @property
     def folder(self) -> str:
         """Run folder name: what the recorded data depends on (task, cameras, image size, length, placement)."""
-        cameras = f"-{self.cameras.replace(',', '+')}{self.image_size}" if self.cameras else "-lowdim"
         length = f"-len{self.episode_length}" if self.episode_length else ""
+        if self.env == "pusht":  # LeRobot's env: its own camera and resolution
+            return f"{self.name}{length}"
+        cameras = f"-{self.cameras.replace(',', '+')}{self.image_size}" if self.cameras else "-lowdim"
         placement = f"-{self.placement}" if self.placement != "default" else ""
         return f"{self.name}{cameras}{length}{placement}"
 
     @property
     def env_type(self) -> str:
-        return "adroit" if self.env == "adroit" else "fdp_metaworld"
+        return {"adroit": "adroit", "pusht": "pusht"}.get(self.env, "fdp_metaworld")
+
+    def env_flags(self, shift: str) -> list[str]:
+        """``lerobot-eval``'s ``--env.*`` flags for this task under ``shift``."""
+        flags = [f"--env.type={self.env_type}", f"--env.task={self.name}"]
+        if self.env != "pusht":  # the project's env types: cameras, resolution, scene shift, placement
+            flags += [f"--env.image_size={self.image_size}", f"--env.shift={shift}", f"--env.placement={self.placement}"]
+            if self.cameras:
+                flags.append(f"--env.cameras={self.cameras}")
+        elif shift != "none":
+            raise ValueError(f"--env.type=pusht has no scene shifts; got shift={shift!r}")
+        if self.episode_length:
+            flags.append(f"--env.episode_length={self.episode_length}")
+        return flags
 
 
 @contextmanager
@@ -270,7 +285,7 @@ class Runner:
     ) -> dict:
         """Evaluate ``checkpoint`` into ``out`` once (``episodes`` from env seed ``seed``; default: the
         budget's test episodes and seeds; ``policy_flags`` added to lerobot-eval's) and return LeRobot's
-        overall metrics plus ``successes``, the per-episode outcomes in seed order."""
+        overall metrics plus ``successes`` and ``max_rewards``, the per-episode outcomes in seed order."""
         with self._hold(out):
             return self._evaluate(task, checkpoint, out, shift, episodes or self.budget.eval_episodes,
                                   self.budget.test_seed if seed is None else seed, policy_flags)
@@ -282,8 +297,9 @@ class Runner:
             self._check_reports_success(task)
             self._run_eval(task, checkpoint, out, shift, episodes, seed, policy_flags)
         eval_info = json.loads(info.read_text())
-        successes = [bool(s) for t in eval_info.get("per_task", []) for s in t["metrics"]["successes"]]
-        return {**eval_info["overall"], "successes": successes}
+        per_task = [t["metrics"] for t in eval_info.get("per_task", [])]
+        return {**eval_info["overall"], "successes": [bool(s) for m in per_task for s in m["successes"]],
+                "max_rewards": [float(r) for m in per_task for r in m["max_rewards"]]}
 
     def _check_reports_success(self, task: Task) -> None:
         """Refuse an env whose step info lacks ``is_success``: LeRobot 0.6.1's lerobot-eval would count
@@ -302,11 +318,7 @@ class Runner:
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
             f"--policy.device={self.budget.device}",
-            f"--env.type={task.env_type}",
-            f"--env.task={task.name}",
-            f"--env.image_size={task.image_size}",
-            f"--env.shift={shift}",
-            f"--env.placement={task.placement}",
+            *task.env_flags(shift),
             *self._video_flags(task),
             f"--eval.n_episodes={episodes}",
             f"--eval.batch_size={min(self.budget.eval_batch, episodes)}",
@@ -314,10 +326,6 @@ class Runner:
             f"--seed={seed}",
             f"--output_dir={out}",
         ]
-        if task.cameras:
-            command.append(f"--env.cameras={task.cameras}")
-        if task.episode_length:
-            command.append(f"--env.episode_length={task.episode_length}")
         config = checkpoint / "config.json"
         if config.exists() and json.loads(config.read_text()).get("type") == "fdp":
             command.append(f"--policy.on_deprioritized_failure={self.budget.on_deprioritized_failure}")
@@ -329,7 +337,10 @@ class Runner:
     @staticmethod
     def _video_flags(task: Task) -> list[str]:
         """lerobot-eval renders videos of 10 episodes every step: with cameras they show the first
-        policy camera's own frames (no second render); state-only tasks get small ones."""
+        policy camera's own frames (no second render); state-only tasks get small ones; LeRobot's env types
+        keep its defaults."""
+        if task.env == "pusht":
+            return []
         if not task.cameras:
             return ["--env.render_size=48"]
         return [f"--env.render_camera={task.cameras.split(',')[0]}", f"--env.render_size={task.image_size}"]

@@ -178,6 +178,33 @@ def test_the_benchmark_runner_refuses_an_env_without_is_success(plugin, tmp_path
     assert len(calls) == 1 and runner._reports_success == {("tinyreach", "Reach-v0")}
 
 
+class ReachEveryOtherEpisode:
+    """A scripted expert (``reset``/``act``) that reaches the goal in every other episode and stands still in
+    the others, so half of its rollouts fail."""
+
+    def reset(self, env, rng):
+        self.episodes = getattr(self, "episodes", 0) + 1
+
+    def act(self, env):
+        return reach({}, env) if self.episodes % 2 else np.zeros(2, np.float32)
+
+
+def test_recording_only_successes_discards_the_failed_rollouts(plugin, tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_fdp.datasets.from_env import record_from_env
+
+    recorded = record_from_env(env_config(episode_length=20), tmp_path / "data", episodes=3, repo_id="local/reach",
+                               expert=ReachEveryOtherEpisode(), successes_only=True)
+    assert recorded["episodes"] == 3 and recorded["rollouts"] == 5 and recorded["successes"] == 3
+    dataset = LeRobotDataset("local/reach", root=tmp_path / "data")
+    assert dataset.meta.total_episodes == 3 and dataset.num_frames == recorded["frames"]
+    lengths = [int(e["length"]) for e in dataset.meta.episodes]
+    assert max(lengths) < 20  # every episode written ended on its success, none ran to the time limit
+    with pytest.raises(FileExistsError):  # and an existing folder is never written into
+        record_from_env(env_config(), tmp_path / "data", episodes=1, expert=ReachEveryOtherEpisode())
+
+
 @pytest.mark.slow  # lerobot-train and lerobot-eval as subprocesses
 def test_fdp_trains_on_a_plugin_env_and_evaluates_with_lerobot_eval(plugin, tmp_path):
     from lerobot_fdp.datasets.from_env import record_from_env

@@ -99,12 +99,18 @@ def record_from_env(
     seed: int = 0,
     max_steps: int | None = None,
     task: str | None = None,
+    successes_only: bool = False,
+    expert=None,
 ) -> dict:
     """Roll out ``episodes`` episodes of ``env_cfg`` (seeds ``seed, seed + 1, ...``) and write them to a
     new LeRobotDataset at ``output``. Each episode ends when the env terminates or truncates, or after
-    ``max_steps`` (default: the config's ``episode_length``, else ``DEFAULT_MAX_STEPS``). Returns
-    ``{"frames", "episodes", "successes"}`` (``successes`` counts episodes whose ``info["is_success"]``
-    was ever true; ``None`` when the env never reports ``is_success``)."""
+    ``max_steps`` (default: the config's ``episode_length``, else ``DEFAULT_MAX_STEPS``). With
+    ``successes_only``, an episode whose ``info["is_success"]`` never turned true is discarded and rolling
+    out goes on until ``episodes`` are written, in at most ``3 * episodes`` rollouts (a scripted expert's
+    demonstrations). Returns ``{"frames", "episodes", "rollouts", "successes"}`` (``episodes`` written;
+    ``successes`` counts rollouts whose ``info["is_success"]`` was ever true; ``None`` when the env never
+    reports ``is_success``). ``expert``, instead of ``act``: one of the project's scripted experts
+    (``reset(env, rng)`` after every ``env.reset``, then ``act(env)``; ``lerobot_fdp.experts``)."""
     from lerobot.datasets import LeRobotDataset
 
     if episodes < 1:
@@ -119,13 +125,17 @@ def record_from_env(
     limit = max_steps or getattr(env_cfg, "episode_length", None) or DEFAULT_MAX_STEPS
     action_space = env.action_space
     dataset, features = None, None
-    frames, successes, reported = 0, 0, False
+    frames, successes, reported, written, rollouts = 0, 0, False, 0, 0
     try:
-        for episode in range(episodes):
+        while written < episodes and rollouts < (3 * episodes if successes_only else episodes):
+            episode, rollouts = rollouts, rollouts + 1
             raw, _ = env.reset(seed=seed + episode)
             action_space.seed(int(rng.integers(2**31)))
+            if expert is not None:
+                expert.reset(env.unwrapped, np.random.default_rng([seed + episode, 12345]))
+                act = lambda _raw, unwrapped: expert.act(unwrapped)  # noqa: E731
             succeeded = False
-            for _ in range(limit):
+            for length in range(1, limit + 1):
                 observation = env_preprocessor(preprocess_observation(raw))
                 action = np.asarray(act(raw, env.unwrapped) if act else action_space.sample(), dtype=np.float32)
                 if dataset is None:
@@ -134,7 +144,6 @@ def record_from_env(
                                                     robot_type=env_cfg.type, use_videos=False)
                 dataset.add_frame({**to_frame(observation, features), ACTION: action,
                                    "task": task or env_cfg.task or env_cfg.type})
-                frames += 1
                 raw, _, terminated, truncated, info = env.step(action)
                 if "is_success" in info:
                     reported = True
@@ -142,10 +151,15 @@ def record_from_env(
                 if terminated or truncated:
                     break
             successes += succeeded
-            dataset.save_episode()
-            logger.info("episode %d: %d frames so far, success=%s", episode, frames, succeeded)
+            if successes_only and not succeeded:
+                dataset.clear_episode_buffer()
+            else:
+                frames += length
+                dataset.save_episode()
+                written += 1
+            logger.info("rollout %d: success=%s; %d episodes, %d frames written", episode, succeeded, written, frames)
     finally:
         vec.close()
         if dataset is not None:
             dataset.finalize()
-    return {"frames": frames, "episodes": episodes, "successes": successes if reported else None}
+    return {"frames": frames, "episodes": written, "rollouts": rollouts, "successes": successes if reported else None}

@@ -23,4 +23,8 @@ def make_expert(env_type: str, task: str, noise: float | None = None):
         from lerobot_fdp.experts.metaworld_experts import MetaworldExpert
 
         return MetaworldExpert(task) if noise is None else MetaworldExpert(task, noise=noise)
-    raise ValueError(f"Unknown env {env_type!r}; valid: adroit, metaworld")
+    if env_type == "pusht":  # LeRobot's --env.type=pusht (gym-pusht); deterministic, so no noise
+        from lerobot_fdp.experts.pusht import PushTExpert
+
+        return PushTExpert()
+    raise ValueError(f"Unknown env {env_type!r}; valid: adroit, metaworld, pusht")
