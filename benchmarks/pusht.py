@@ -10,6 +10,8 @@ the per-episode paired bootstrap, on success and on the episode's maximum reward
 ``avg_max_reward``: coverage / 0.95, clipped at 1). Resumable: finished steps are reused.
 
     .venv/bin/python -m benchmarks.pusht --root runs/pusht --jobs 2
+
+``--demos``, ``--steps`` and ``--episodes`` change the registered plan's numbers for a smoke run only.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +39,7 @@ BUDGET = Budget(steps=2000, batch_size=32, lr=5e-4, warmup_steps=100, eval_episo
                 num_workers=0)
 
 
-def record(root: Path) -> Path:
+def record(root: Path, demos: int) -> Path:
     """The demonstrations, once: ``DEMOS`` successful episodes of the scripted expert, failed rollouts
     discarded; ``recording.json`` beside them says how many rollouts it took."""
     from lerobot.envs.configs import PushtEnv
@@ -44,21 +47,21 @@ def record(root: Path) -> Path:
     from lerobot_fdp.datasets.from_env import record_from_env
     from lerobot_fdp.experts.pusht import PushTExpert
 
-    data = root / "data" / f"{DEMOS}demos"
+    data = root / "data" / f"{demos}demos"
     info = root / "data" / "recording.json"
     if info.is_file():
         return data
     started = time.time()
-    recorded = record_from_env(PushtEnv(), data, DEMOS, repo_id=f"local/{TASK.name}", expert=PushTExpert(),
+    recorded = record_from_env(PushtEnv(), data, demos, repo_id=f"local/{TASK.name}", expert=PushTExpert(),
                                seed=RECORD_SEED, successes_only=True)
-    if recorded["episodes"] < DEMOS:
-        raise RuntimeError(f"the PushT expert wrote {recorded['episodes']} of {DEMOS} demonstrations in "
+    if recorded["episodes"] < demos:
+        raise RuntimeError(f"the PushT expert wrote {recorded['episodes']} of {demos} demonstrations in "
                            f"{recorded['rollouts']} rollouts; delete {data} and look at the expert")
     info.write_text(json.dumps({**recorded, "first_seed": RECORD_SEED, "record_s": time.time() - started}, indent=1))
     return data
 
 
-def expert_on_test_episodes(root: Path) -> dict:
+def expert_on_test_episodes(root: Path, episodes: int) -> dict:
     """The expert itself on the test episodes (privileged block pose, 300 steps): what a policy imitating it
     perfectly would reach."""
     out = root / "expert-test.json"
@@ -71,7 +74,7 @@ def expert_on_test_episodes(root: Path) -> dict:
 
     env = gym.make("gym_pusht/PushT-v0", obs_type="state", max_episode_steps=300).unwrapped
     expert, successes, max_rewards = PushTExpert(), [], []
-    for seed in range(TEST_SEED, TEST_SEED + TEST_EPISODES):
+    for seed in range(TEST_SEED, TEST_SEED + episodes):
         env.reset(seed=seed)
         expert.reset(env, np.random.default_rng([seed, 12345]))
         best, success = 0.0, False
@@ -107,10 +110,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, required=True)
     parser.add_argument("--jobs", type=int, default=2, help="trainings/evaluations at once (one core each)")
+    parser.add_argument("--demos", type=int, default=DEMOS)
+    parser.add_argument("--steps", type=int, default=BUDGET.steps)
+    parser.add_argument("--episodes", type=int, default=TEST_EPISODES)
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    data = record(args.root)
-    runner = Runner(args.root, BUDGET, verbose=False)
+    budget = replace(BUDGET, steps=args.steps, eval_episodes=args.episodes)
+    data = record(args.root, args.demos)
+    runner = Runner(args.root, budget, verbose=False)
     results: dict[str, dict] = {}
 
     def unit(method: str) -> None:
@@ -121,12 +128,12 @@ def main() -> None:
         results[method] = {**tested, "checkpoint": str(checkpoint), "train_s": train_s}
 
     runner.run_parallel(unit, [(method,) for method in METHODS], jobs=args.jobs)
-    expert = expert_on_test_episodes(args.root)
+    expert = expert_on_test_episodes(args.root, args.episodes)
     recording = json.loads((args.root / "data" / "recording.json").read_text())
     lines = [
-        f"E4, --env.type=pusht: {TEST_EPISODES} test episodes (env seeds {TEST_SEED}-{TEST_SEED + TEST_EPISODES - 1}), "
-        f"{DEMOS} scripted demonstrations ({recording['rollouts']} rollouts), {BUDGET.steps} steps at batch "
-        f"{BUDGET.batch_size} per network, one training seed",
+        f"E4, --env.type=pusht: {args.episodes} test episodes (env seeds {TEST_SEED}-{TEST_SEED + args.episodes - 1}), "
+        f"{args.demos} scripted demonstrations ({recording['rollouts']} rollouts), {budget.steps} steps at batch "
+        f"{budget.batch_size} per network, one training seed",
         "",
         "| policy | success | avg max reward | train (s) |",
         "|---|---:|---:|---:|",

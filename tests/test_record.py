@@ -92,3 +92,26 @@ def test_the_same_seed_records_the_same_frames(tmp_path):
     assert first.num_rows > 10 and first.column_names == again.column_names
     for column in first.column_names:
         assert first[column].to_pylist() == again[column].to_pylist(), column
+
+
+def test_record_pusht_keeps_the_experts_successes_with_lerobots_keys(tmp_path, capsys):
+    """``--env pusht``: LeRobot's env type, the scripted expert, the keys lerobot-eval feeds a policy."""
+    pytest.importorskip("gym_pusht", reason="the project's 'pusht' extra")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "pusht"
+    assert main(["--env", "pusht", "--successes", "2", "--seed", "1000", "--output", str(out)]) == 0
+    assert "Expert success rate: 100.0% (2/2); wrote 2 episodes" in capsys.readouterr().out
+    ds = LeRobotDataset("local/pusht", root=out)
+    assert ds.num_episodes == 2 and ds.fps == 10
+    item = ds[0]
+    assert item["observation.image"].shape == (3, 96, 96) and item["observation.state"].shape == (2,)
+    assert item["action"].shape == (2,)
+
+
+@pytest.mark.parametrize("flags", [["--cameras", "top"], ["--shift", "color"], ["--image-size", "64"]])
+def test_record_pusht_refuses_the_project_envs_flags(tmp_path, capsys, flags):
+    out = tmp_path / "pusht"
+    assert main(["--env", "pusht", "--output", str(out), *flags]) == 2
+    assert f"{flags[0]} is not available with --env pusht" in capsys.readouterr().err
+    assert not out.exists()

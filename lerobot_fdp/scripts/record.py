@@ -14,6 +14,12 @@ How it was recorded (env, task, seeds, placement, shift, cameras, expert noise) 
 ``meta/recording.json`` beside LeRobot's own metadata; ``lerobot-eval --env.placement=...`` applies the
 same placement range.
 Bad input (unknown env/task/camera/shift, an existing output folder) fails before anything is written.
+
+``--env pusht`` records LeRobot's own ``--env.type=pusht`` (the project's ``pusht`` extra) with the scripted
+PushT expert, through LeRobot's env processors (``lerobot_fdp.datasets.from_env``), so the dataset has the
+keys ``lerobot-eval --env.type=pusht`` feeds a policy (``observation.image`` 96x96, ``observation.state``)::
+
+    lerobot-fdp-record --env pusht --successes 100 --seed 100000 --output data/pusht
 """
 
 from __future__ import annotations
@@ -52,7 +58,7 @@ SUITES = {
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="lerobot-fdp-record", description=__doc__.split("\n")[0])
-    p.add_argument("--env", default="adroit", help="adroit | metaworld")
+    p.add_argument("--env", default="adroit", help="adroit | metaworld | pusht (LeRobot's --env.type=pusht)")
     p.add_argument("--task", default="door", help="adroit: door|hammer|pen|relocate; metaworld: e.g. push-v3")
     p.add_argument("--episodes", type=int, default=50, help="episodes to roll out (successful ones are kept)")
     p.add_argument(
@@ -224,10 +230,34 @@ def write_recording_info(args: argparse.Namespace, cams: list[str], n_success: i
     (Path(args.output) / "meta" / "recording.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
+def record_pusht(args: argparse.Namespace) -> dict:
+    """``--env pusht``: LeRobot's env type at its defaults (``--max-steps`` its episode length), the PushT
+    expert's successful episodes only when ``--successes`` is given."""
+    from lerobot.envs.configs import PushtEnv
+
+    from lerobot_fdp.datasets.from_env import record_from_env
+    from lerobot_fdp.experts import make_expert
+
+    for flag, value, default in (("--cameras", args.cameras, ""), ("--shift", args.shift, "none"),
+                                 ("--placement", args.placement, "default"), ("--image-size", args.image_size, 96)):
+        if value != default:
+            raise ValueError(f"{flag} is not available with --env pusht (LeRobot's env has one 96x96 camera); got {value!r}")
+    if Path(args.output).exists():
+        raise FileExistsError(f"Output folder {args.output!r} already exists; choose a new --output")
+    config = PushtEnv(episode_length=args.max_steps) if args.max_steps else PushtEnv()
+    wanted = args.successes or args.episodes
+    recorded = record_from_env(config, Path(args.output), wanted, repo_id=args.repo_id or "local/pusht",
+                               expert=make_expert("pusht", config.task), seed=args.seed,
+                               successes_only=bool(args.successes))
+    print(f"Expert success rate: {recorded['successes'] / recorded['rollouts']:.1%} "
+          f"({recorded['successes']}/{recorded['rollouts']}); wrote {recorded['episodes']} episodes to {args.output}")
+    return recorded
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        record(args)
+        record_pusht(args) if args.env == "pusht" else record(args)
     except (ValueError, FileExistsError) as err:
         print(f"lerobot-fdp-record: error: {err}", file=sys.stderr)
         return 2
