@@ -490,3 +490,15 @@ def test_fdp_evaluations_pin_the_failure_mode_and_other_policies_get_no_fdp_flag
     assert "--policy.on_deprioritized_failure=ignore" in commands[0]
     assert commands[1][-2:] == ["--policy.on_deprioritized_failure=base", "--policy.residual_scale=0"]
     assert not any("on_deprioritized_failure" in flag for flag in commands[2])
+
+
+def test_lerobots_pusht_is_evaluated_at_its_defaults_and_the_project_envs_keep_their_flags():
+    pusht = Task("pusht", "PushT-v0", priorities=("prop>vision",))
+    assert pusht.env_flags("none") == ["--env.type=pusht", "--env.task=PushT-v0"]
+    assert pusht.folder == "PushT-v0"
+    with pytest.raises(ValueError, match="pusht has no scene shifts"):
+        pusht.env_flags("occlusion")
+    push = Task("metaworld", "push-v3", cameras="corner2", image_size=64, placement="narrow", episode_length=200)
+    assert push.env_flags("color") == [
+        "--env.type=fdp_metaworld", "--env.task=push-v3", "--env.image_size=64", "--env.shift=color",
+        "--env.placement=narrow", "--env.cameras=corner2", "--env.episode_length=200"]
