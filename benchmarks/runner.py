@@ -299,7 +299,7 @@ class Runner:
         eval_info = json.loads(info.read_text())
         per_task = [t["metrics"] for t in eval_info.get("per_task", [])]
         return {**eval_info["overall"], "successes": [bool(s) for m in per_task for s in m["successes"]],
-                "max_rewards": [float(r) for m in per_task for r in m["max_rewards"]]}
+                "max_rewards": [float(r) for m in per_task for r in m.get("max_rewards", [])]}
 
     def _check_reports_success(self, task: Task) -> None:
         """Refuse an env whose step info lacks ``is_success``: LeRobot 0.6.1's lerobot-eval would count
