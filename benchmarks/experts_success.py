@@ -41,34 +41,51 @@ def main() -> None:
         success_rate(args, args.task)
 
 
-def success_rate(args: argparse.Namespace, task: str) -> float:
+def make_env(env: str, task: str, placement: str = "default"):
+    """The env an expert is measured on: the project's (its recorder's episode length) or LeRobot's PushT
+    as ``--env.type=pusht`` makes it (``PushtEnv``'s episode length), with state observations."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if args.env == "pusht":  # gym-pusht as LeRobot's --env.type=pusht makes it: 300 steps
+        if env == "pusht":
             import gymnasium as gym
             import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
+            from lerobot.envs.configs import PushtEnv
 
-            env = gym.make(f"gym_pusht/{task}", obs_type="state", max_episode_steps=300)
+            return gym.make(f"gym_pusht/{task}", obs_type="state", max_episode_steps=PushtEnv().episode_length)
+        if env == "adroit":
+            from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
         else:
-            if args.env == "adroit":
-                from lerobot_fdp.envs.adroit import AdroitFDPEnv as Env
-            else:
-                from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
-            env = Env(task=task, max_episode_steps=SUITES[args.env][3], placement=args.placement)
-    expert = make_expert(args.env, task)
-    n_ok, t0 = 0, time.time()
-    for seed in range(args.seed, args.seed + args.episodes):
+            from lerobot_fdp.envs.metaworld_env import MetaworldFDPEnv as Env
+        return Env(task=task, max_episode_steps=SUITES[env][3], placement=placement)
+
+
+def run_episodes(env, expert, seeds) -> list[dict]:
+    """One episode of ``expert`` per seed, seeded as the recorder seeds it: ``success`` (``is_success`` at the
+    episode's end) and ``max_reward`` of each, in seed order."""
+    outcomes = []
+    for seed in seeds:
         env.reset(seed=seed)
         expert.reset(env.unwrapped, np.random.default_rng([seed, 12345]))  # as lerobot_fdp.scripts.record.rollout
+        best = -np.inf
         while True:
-            _, _, terminated, truncated, info = env.step(expert.act(env.unwrapped))
+            _, reward, terminated, truncated, info = env.step(expert.act(env.unwrapped))
+            best = max(best, float(reward))
             if terminated or truncated:
                 break
-        n_ok += bool(info["is_success"])
-        if args.verbose:
-            extra = expert.debug(env.unwrapped) if hasattr(expert, "debug") else ""
-            print(f"seed {seed}: success={info['is_success']} {extra}", flush=True)
+        outcomes.append({"seed": seed, "success": bool(info["is_success"]), "max_reward": best,
+                         "debug": expert.debug(env.unwrapped) if hasattr(expert, "debug") else ""})
+    return outcomes
+
+
+def success_rate(args: argparse.Namespace, task: str) -> float:
+    env = make_env(args.env, task, args.placement)
+    t0 = time.time()
+    outcomes = run_episodes(env, make_expert(args.env, task), range(args.seed, args.seed + args.episodes))
     dt = time.time() - t0
+    if args.verbose:
+        for o in outcomes:
+            print(f"seed {o['seed']}: success={o['success']} {o['debug']}", flush=True)
+    n_ok = sum(o["success"] for o in outcomes)
     print(f"{args.env}/{task} ({args.placement} placement): success {n_ok}/{args.episodes} = {n_ok / args.episodes:.0%} "
           f"({dt / args.episodes:.2f} s/episode)", flush=True)
     env.close()

@@ -62,29 +62,17 @@ def record(root: Path, demos: int) -> Path:
 
 
 def expert_on_test_episodes(root: Path, episodes: int) -> dict:
-    """The expert itself on the test episodes (privileged block pose, 300 steps): what a policy imitating it
-    perfectly would reach."""
+    """The expert itself on the test episodes (privileged block pose, LeRobot's 300 steps): what a policy
+    imitating it perfectly would reach."""
     out = root / "expert-test.json"
     if out.is_file():
         return json.loads(out.read_text())
-    import gymnasium as gym
-    import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
+    from benchmarks.experts_success import make_env, run_episodes
+    from lerobot_fdp.experts import make_expert
 
-    from lerobot_fdp.experts.pusht import PushTExpert
-
-    env = gym.make("gym_pusht/PushT-v0", obs_type="state", max_episode_steps=300).unwrapped
-    expert, successes, max_rewards = PushTExpert(), [], []
-    for seed in range(TEST_SEED, TEST_SEED + episodes):
-        env.reset(seed=seed)
-        expert.reset(env, np.random.default_rng([seed, 12345]))
-        best, success = 0.0, False
-        for _ in range(300):
-            _, reward, terminated, _, info = env.step(expert.act(env))
-            best, success = max(best, float(reward)), success or bool(info["is_success"])
-            if terminated:
-                break
-        successes.append(success)
-        max_rewards.append(best)
+    outcomes = run_episodes(make_env("pusht", TASK.name), make_expert("pusht", TASK.name),
+                            range(TEST_SEED, TEST_SEED + episodes))
+    successes, max_rewards = [o["success"] for o in outcomes], [o["max_reward"] for o in outcomes]
     result = {"pc_success": 100 * float(np.mean(successes)), "avg_max_reward": float(np.mean(max_rewards)),
               "successes": successes, "max_rewards": max_rewards}
     out.write_text(json.dumps(result, indent=1))

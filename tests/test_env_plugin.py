@@ -205,6 +205,22 @@ def test_recording_only_successes_discards_the_failed_rollouts(plugin, tmp_path)
         record_from_env(env_config(), tmp_path / "data", episodes=1, expert=ReachEveryOtherEpisode())
 
 
+def test_recording_only_successes_of_an_expert_that_never_succeeds_leaves_nothing(plugin, tmp_path):
+    from lerobot_fdp.datasets.from_env import record_from_env
+
+    class StandStill:
+        def reset(self, env, rng):
+            pass
+
+        def act(self, env):
+            return np.zeros(2, np.float32)
+
+    with pytest.raises(ValueError, match="none of 6 rollouts of --env.type=tinyreach succeeded; wrote nothing"):
+        record_from_env(env_config(episode_length=5), tmp_path / "data", episodes=2, repo_id="local/reach",
+                        expert=StandStill(), successes_only=True, seed=100)
+    assert not (tmp_path / "data").exists()
+
+
 @pytest.mark.slow  # lerobot-train and lerobot-eval as subprocesses
 def test_fdp_trains_on_a_plugin_env_and_evaluates_with_lerobot_eval(plugin, tmp_path):
     from lerobot_fdp.datasets.from_env import record_from_env

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -124,6 +125,8 @@ def record_from_env(
     rng = np.random.default_rng(seed)
     limit = max_steps or getattr(env_cfg, "episode_length", None) or DEFAULT_MAX_STEPS
     action_space = env.action_space
+    if expert is not None:
+        act = lambda _raw, unwrapped: expert.act(unwrapped)  # noqa: E731
     dataset, features = None, None
     frames, successes, reported, written, rollouts = 0, 0, False, 0, 0
     try:
@@ -133,7 +136,6 @@ def record_from_env(
             action_space.seed(int(rng.integers(2**31)))
             if expert is not None:
                 expert.reset(env.unwrapped, np.random.default_rng([seed + episode, 12345]))
-                act = lambda _raw, unwrapped: expert.act(unwrapped)  # noqa: E731
             succeeded = False
             for length in range(1, limit + 1):
                 observation = env_preprocessor(preprocess_observation(raw))
@@ -162,4 +164,8 @@ def record_from_env(
         vec.close()
         if dataset is not None:
             dataset.finalize()
+        if written == 0:  # every rollout discarded, or a fault before the first episode: no empty dataset left
+            shutil.rmtree(output, ignore_errors=True)
+    if written == 0:
+        raise ValueError(f"none of {rollouts} rollouts of --env.type={env_cfg.type} succeeded; wrote nothing to {output}")
     return {"frames": frames, "episodes": written, "rollouts": rollouts, "successes": successes if reported else None}

@@ -4,12 +4,13 @@ camera and the agent's position only.
 
 The T block (gym-pusht) is quasi-static: it moves only while the disc agent (radius 15) pushes it.
 Every control step the expert re-plans from the block's pose error ``E = (dx, dy, L * dtheta)`` of its
-centre of gravity (angle scaled by ``L`` px/rad, wrapped to [-pi, pi]):
+centre of gravity (angle scaled by ``L`` px/rad, wrapped to [-pi, pi]); the goal pose, the centre of
+gravity and the block's inertia are read from the env at ``reset``:
 
 - Candidate pushes are points on the T's outline (every few px on each edge, away from the concave
   corners the disc cannot reach) pushed along the edge's inward normal ``d``. A push at lever arm ``r``
-  from the CoG moves the block along ``u = (d, L * (r x d) / I)`` (the rigid-body impulse response,
-  mass 1, inertia ``I``): through the CoG it translates, near the bar's ends it mostly rotates.
+  from the CoG moves the block along ``u = (d, L * (r x d) / I)`` (the rigid-body impulse response per
+  unit mass, ``I`` the block's moment over its mass): through the CoG it translates, near the bar's ends it mostly rotates.
 - The best push maximises the progress ``u . E / |u|`` (the rate the error shrinks), minus a small cost
   for the detour to reach it; the current push is kept while it stays nearly as good (hysteresis).
 - Approach: the agent goes to a pre-push point ``MARGIN`` px outside the edge, straight when that path
@@ -29,9 +30,6 @@ import shapely.geometry as sg
 AGENT_R = 15.0
 OUTLINE = np.array([(-60, 0), (60, 0), (60, 30), (15, 30), (15, 120), (-15, 120), (-15, 30), (-60, 30)], float)
 CONCAVE = {3, 6}  # outline vertices at the stem's root: the disc cannot reach within AGENT_R of them
-COG = np.array([0.0, 45.0])  # in the block's frame
-INERTIA = 3000.0  # the env's block moment (mass 1): twice the bar's moment about the body origin
-GOAL = np.array([256.0, 256.0, np.pi / 4])  # body-origin pose (x, y, angle)
 L = 55.0  # px per rad in the pose error (~ the block's radius of gyration)
 ORBIT = 95.0  # radius of the detour circle about the CoG (the T reaches 75 px from its CoG)
 MARGIN = 6.0  # clearance of the pre-push point beyond contact
@@ -77,7 +75,12 @@ class PushTExpert:
         self.points, self.normals = contact_candidates()
 
     def reset(self, env, rng: np.random.Generator) -> None:
-        """Forget the current push; the expert is deterministic, so ``rng`` is unused."""
+        """Read the episode's goal and the block's mass properties; forget the current push. The expert is
+        deterministic, so ``rng`` is unused."""
+        self.cog_local = np.array(env.block.center_of_gravity)  # in the block's frame
+        self.inertia = env.block.moment / env.block.mass
+        self.goal = np.array(env.goal_pose, dtype=float)  # body-origin pose (x, y, angle)
+        self.goal_cog = self.goal[:2] + rot(self.goal[2]) @ self.cog_local
         self.choice: int | None = None
         self.pushing = False
 
@@ -86,19 +89,18 @@ class PushTExpert:
         angle = float(env.block.angle)
         R = rot(angle)
         origin = np.array(env.block.position)
-        cog = origin + R @ COG
-        goal_cog = GOAL[:2] + rot(GOAL[2]) @ COG
-        error = np.array([*(goal_cog - cog), L * wrap(GOAL[2] - angle)])
+        cog = origin + R @ self.cog_local
+        error = np.array([*(self.goal_cog - cog), L * wrap(self.goal[2] - angle)])
         outline = sg.Polygon(origin + OUTLINE @ R.T)
         return cog, R, error, outline
 
     def _scores(self, cog, R, error, agent):
         """Score (K,) of every candidate push, its motion u (K, 3), world contact point (K, 2) and normal (K, 2)."""
-        p = self.points @ R.T + (cog - R @ COG)  # world contact points
+        p = self.points @ R.T + (cog - R @ self.cog_local)  # world contact points
         n = self.normals @ R.T
         d = -n
         r = p - cog
-        u = np.column_stack([d, L * (r[:, 0] * d[:, 1] - r[:, 1] * d[:, 0]) / INERTIA])
+        u = np.column_stack([d, L * (r[:, 0] * d[:, 1] - r[:, 1] * d[:, 0]) / self.inertia])
         progress = u @ error / np.linalg.norm(u, axis=1)
         pre = p + n * (AGENT_R + MARGIN)
         reachable = np.all((pre > LO) & (pre < HI), axis=1)
@@ -125,7 +127,7 @@ class PushTExpert:
                 return self._approach(agent, pre, cog, outline)
         J = max(0.0, u[k] @ error / (u[k] @ u[k]))
         r = p[k] - cog
-        advance = J * (1 + cross(r, -n[k]) ** 2 / INERTIA)
+        advance = J * (1 + cross(r, -n[k]) ** 2 / self.inertia)
         target = touch - n[k] * min(advance, MAX_PUSH)
         return np.clip(target, LO, HI).astype(np.float32)
 

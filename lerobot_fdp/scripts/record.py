@@ -238,12 +238,11 @@ def record_pusht(args: argparse.Namespace) -> dict:
     from lerobot_fdp.datasets.from_env import record_from_env
     from lerobot_fdp.experts import make_expert
 
-    for flag, value, default in (("--cameras", args.cameras, ""), ("--shift", args.shift, "none"),
-                                 ("--placement", args.placement, "default"), ("--image-size", args.image_size, 96)):
-        if value != default:
-            raise ValueError(f"{flag} is not available with --env pusht (LeRobot's env has one 96x96 camera); got {value!r}")
-    if Path(args.output).exists():
-        raise FileExistsError(f"Output folder {args.output!r} already exists; choose a new --output")
+    defaults = parse_args(["--output", args.output])
+    for name in ("cameras", "shift", "placement", "image_size"):
+        if getattr(args, name) != getattr(defaults, name):
+            raise ValueError(f"--{name.replace('_', '-')} is not available with --env pusht (LeRobot's env has one "
+                             f"96x96 camera); got {getattr(args, name)!r}")
     config = PushtEnv(episode_length=args.max_steps) if args.max_steps else PushtEnv()
     wanted = args.successes or args.episodes
     recorded = record_from_env(config, Path(args.output), wanted, repo_id=args.repo_id or "local/pusht",
