@@ -22,6 +22,10 @@ TESTS = Path(__file__).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
 ENV.pop("MUJOCO_GL", None)  # the plugin must not set it either
 
+# What importing LeRobot's modules sets (cv2's, gymnasium's, lerobot.configs'): docs/lerobot-fixes.md.
+LEROBOT_MODULES_SET = ("LD_LIBRARY_PATH", "QT_QPA_FONTDIR", "QT_QPA_PLATFORM_PLUGIN_PATH", "PYGAME_HIDE_SUPPORT_PROMPT",
+                       "TORCHINDUCTOR_CACHE_DIR")
+
 # What a CLI has imported when LeRobot's plugin discovery imports the plugin (lerobot-train's and
 # lerobot-eval's modules set a few variables of their own: cv2's LD_LIBRARY_PATH, pygame's, torch's).
 IMPORT_CHECK = """
@@ -46,22 +50,32 @@ print(json.dumps(os.environ.get("MUJOCO_GL")))
 """
 
 
-@pytest.mark.slow  # a fresh interpreter
-def test_in_a_cli_that_imports_no_policy_the_plugin_adds_only_gymnasiums_pygame_variable():
-    """``lerobot-teleoperate`` imports none of LeRobot's policies; its own imports have set cv2's and torch's
-    variables before plugin discovery, so importing the plugin there adds only gymnasium's
-    ``PYGAME_HIDE_SUPPORT_PROMPT``: registering env types imports LeRobot's ``lerobot.envs.configs``,
-    which imports gymnasium, whose ``__init__`` sets it (teleoperate imports no gymnasium)."""
+@pytest.mark.slow  # a fresh interpreter each
+@pytest.mark.parametrize("cli, added", [
+    ("lerobot_rollout", []),
+    ("lerobot_teleoperate", ["PYGAME_HIDE_SUPPORT_PROMPT"]),
+    ("lerobot_calibrate", ["PYGAME_HIDE_SUPPORT_PROMPT", "TORCHINDUCTOR_CACHE_DIR"]),
+])
+def test_in_a_cli_the_plugin_adds_only_the_variables_of_the_lerobot_modules_it_registers_with(cli, added):
+    """Every CLI that discovers plugins has imported cv2 (and its LD_LIBRARY_PATH / QT_QPA_* variables)
+    before the plugin. A CLI that imports no gymnasium (``lerobot-teleoperate``) gets gymnasium's
+    ``PYGAME_HIDE_SUPPORT_PROMPT`` from the plugin's ``lerobot.envs.configs``; one that imports no
+    ``lerobot.configs`` either (``lerobot-calibrate``) also gets its ``TORCHINDUCTOR_CACHE_DIR``
+    (``docs/lerobot-fixes.md``)."""
     code = (
         "import json, os\n"
-        "import lerobot.scripts.lerobot_teleoperate\n"
+        f"import lerobot.scripts.{cli}\n"
         "environ = dict(os.environ)\n"
-        "import lerobot_policy_fdp\n"
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "import sys; assert 'lerobot_policy_fdp' in sys.modules\n"
         "print(json.dumps(sorted(k for k in set(environ) | set(os.environ) if environ.get(k) != os.environ.get(k))))\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=300)
+    # A shell where none of the LeRobot modules has run yet (this test process may have set them all).
+    shell = {k: v for k, v in ENV.items() if k not in LEROBOT_MODULES_SET}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=shell, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert json.loads(result.stdout.strip().splitlines()[-1]) == ["PYGAME_HIDE_SUPPORT_PROMPT"]
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == added
 
 
 @pytest.mark.slow  # a fresh interpreter
