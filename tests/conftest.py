@@ -42,8 +42,10 @@ def random_batch(batch_size: int = 4, n_obs_steps: int = 2, horizon: int = 16, s
     }
 
 
-def write_dataset(root, episodes: int = 4, frames: int = 24, seed: int = 0, image_offset: float = 0.0):
-    """A LeRobotDataset whose action is a smooth function of state (and the camera's brightness)."""
+def write_dataset(root, episodes: int = 4, frames: int = 24, seed: int = 0, image_offset: float = 0.0,
+                  image_size: tuple[int, int] = IMAGE_SHAPE[1:]):
+    """A LeRobotDataset whose action is a smooth function of state (and the camera's brightness); its
+    camera (``image_size`` (H, W)) shows one uniform colour per frame."""
     from lerobot.datasets import LeRobotDataset
 
     features = {
@@ -51,7 +53,7 @@ def write_dataset(root, episodes: int = 4, frames: int = 24, seed: int = 0, imag
         "observation.environment_state": {"dtype": "float32", "shape": (ENV_DIM,), "names": None},
         "observation.images.top": {
             "dtype": "image",
-            "shape": (IMAGE_SHAPE[1], IMAGE_SHAPE[2], IMAGE_SHAPE[0]),
+            "shape": (*image_size, IMAGE_SHAPE[0]),
             "names": ["height", "width", "channels"],
         },
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
@@ -63,7 +65,7 @@ def write_dataset(root, episodes: int = 4, frames: int = 24, seed: int = 0, imag
         for i in range(frames):
             state = np.sin(phase + 0.2 * i + np.arange(STATE_DIM)).astype(np.float32)
             brightness = np.clip(0.5 + 0.4 * state[0] + image_offset, 0, 1)
-            image = np.full((IMAGE_SHAPE[1], IMAGE_SHAPE[2], 3), int(255 * brightness), dtype=np.uint8)
+            image = np.full((*image_size, 3), int(255 * brightness), dtype=np.uint8)
             dataset.add_frame(
                 {
                     "observation.state": state,

@@ -144,8 +144,8 @@ def test_a_saved_level_is_self_contained(tmp_path):
     *_, level2 = chain(tmp_path)
     perturbed(level2.residual, seed=5)
     level2.save_pretrained(tmp_path / "top")
-    assert level2.config.base_source == str(tmp_path / "level1") and level2.config.base_path is None
     loaded = FDPPolicy.from_pretrained(tmp_path / "top").eval()
+    assert loaded.config.base_source == str(tmp_path / "level1") and loaded.config.base_path is None
     observations = window(random_batch())
     noise = torch.randn(4, 16, ACTION_DIM)
     assert torch.equal(loaded.predict_action_chunk(observations, noise=noise.clone()),

@@ -87,6 +87,27 @@ def test_residual_checkpoint_is_self_contained(tmp_path, composition, zero_layer
     assert base_weights and all(torch.equal(v, base.state_dict()[k]) for k, v in base_weights.items())
 
 
+def test_building_a_policy_leaves_its_config_as_it_was(tmp_path):
+    """Two residual policies from one config (a notebook habit) both load the base; the config is unchanged."""
+    import draccus
+
+    base = trained(FDPPolicy(tiny_config(priority="prop>vision,env-state")))
+    base.save_pretrained(tmp_path / "base")
+    base.eval()
+    config = tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(tmp_path / "base"))
+    FDPPolicy(config)
+    before = draccus.encode(config)
+    for _ in range(2):
+        policy = FDPPolicy(config)
+        assert draccus.encode(config) == before and config.base_path == str(tmp_path / "base")
+        weights = {k: v for k, v in policy.state_dict().items() if k.startswith("base.")}
+        assert weights and all(torch.equal(v, base.state_dict()[k]) for k, v in weights.items())
+    policy.save_pretrained(tmp_path / "fdp")  # the saved config is self-contained; the one in memory unchanged
+    assert draccus.encode(config) == before
+    saved = FDPConfig.from_pretrained(tmp_path / "fdp")
+    assert saved.base_path is None and saved.base_source == str(tmp_path / "base")
+
+
 def test_base_checkpoint_whose_features_do_not_match_is_rejected(tmp_path):
     FDPPolicy(tiny_config(priority="prop>vision")).save_pretrained(tmp_path / "base")
     with pytest.raises(ValueError, match="observation.environment_state"):

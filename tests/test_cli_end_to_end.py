@@ -227,3 +227,43 @@ def test_a_residual_trained_on_a_uniform_scene_acts_on_it_in_lerobot_eval(base_c
     totals = re.findall(r"FDP fallback total: (\d+) of (\d+) chunks acted on the base alone "
                         r"\(observation\.images\.top: constant x(\d+)\)", black.stderr)
     assert totals and totals[0][0] == totals[0][1] == totals[0][2] and int(totals[0][0]) >= 2, black.stderr[-2000:]
+
+
+def test_a_480x640_camera_stuck_on_black_grey_or_white_is_seen_in_lerobot_eval(base_checkpoint, tmp_path):
+    """A residual trained on a 480x640 uniform scene (brightness 0.1 .. 0.9, resized to 96x96 by the
+    preprocessor) records those constant frames and acts on them in lerobot-eval; a camera stuck on
+    black or white (never trained on) makes it act on the base alone, and under
+    ``--policy.constant_input_check=any`` so does one stuck on grey."""
+    dataset = write_dataset(tmp_path / "data", image_size=(480, 640))
+    out = tmp_path / "fdp"
+    result = train(dataset, out, "--policy.priority=prop>vision,env-state", "--policy.phase=residual",
+                   f"--policy.base_path={base_checkpoint}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    record = FDPPolicy.from_pretrained(checkpoint).constant_frames
+    low, high = (getattr(record, f"{end}_0") for end in ("low", "high"))  # normalised units
+    assert float(record.seen_0) == 1.0 and float((high - low).min()) > 1.0, (low, high)
+    env = {**ENV, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), ENV.get("PYTHONPATH", "")])}
+
+    def fallbacks(*flags) -> tuple[int, int]:
+        """(chunks acted on the base alone, chunks) of a lerobot-eval run at 480x640."""
+        evaluation = subprocess.run(
+            [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
+             "--env.discover_packages_path=uniform_scene_env", "--env.type=fdp_test_uniform_scene",
+             "--env.height=480", "--env.width=640", "--env.episode_length=8", "--eval.n_episodes=1",
+             "--eval.batch_size=1", *flags, f"--output_dir={tmp_path / ('eval' + '-'.join(flags))}"],
+            capture_output=True, text=True, env=env, timeout=300,
+        )
+        assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+        totals = re.findall(r"FDP fallback total: (\d+) of (\d+) chunks", evaluation.stderr)
+        if not totals:
+            assert "failed (constant)" not in evaluation.stderr, evaluation.stderr[-2000:]
+            return 0, -1
+        return int(totals[0][0]), int(totals[0][1])
+
+    assert fallbacks("--env.stuck=0.5") == (0, -1)  # grey, within what training showed: acted on
+    for level in ("0.0", "1.0"):  # black, white: every chunk on the base
+        acted, chunks = fallbacks(f"--env.stuck={level}")
+        assert acted == chunks >= 1, level
+    acted, chunks = fallbacks("--env.stuck=0.5", "--policy.constant_input_check=any")
+    assert acted == chunks >= 1

@@ -16,6 +16,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.input_health import CONSTANT, InputMonitor
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.processor_fdp import FDPImageResizeProcessorStep, make_fdp_pre_post_processors, resize_images
 
@@ -270,3 +271,26 @@ def test_bad_resolution_input_fails_before_training_and_writes_nothing(tiny_data
     assert message in result.stderr, result.stderr[-2000:]
     assert "Start offline training" not in result.stderr
     assert not out.exists()
+
+
+def test_a_camera_stuck_on_any_level_stays_constant_through_the_resize():
+    """A 480x640 camera stuck on each 8-bit level k/255, through FDP's preprocessor (resized to 96x96,
+    normalised): every level is a constant frame to the monitor; one pixel a level off is not."""
+    config = arm_config(480, 640, priority="prop,vision")  # a policy that reads its cameras
+    preprocessor, _ = make_fdp_pre_post_processors(config, arm_stats())
+    monitor = InputMonitor(CAMERAS[:1], CAMERAS[:1], frozen_steps=None, constant_check="any")
+    levels = torch.arange(256) / 255
+    flagged = []
+    for chunk in levels.split(64):  # (64, 3, 480, 640) frames, float as LeRobot's env processors give them
+        frames = chunk.view(-1, 1, 1, 1).expand(-1, 3, 480, 640).contiguous()
+        batch = preprocessor({CAMERAS[0]: frames, CAMERAS[1]: frames, "observation.state": torch.zeros(len(chunk), 6)})
+        found = monitor._failures_of(CAMERAS[0], batch[CAMERAS[0]].unsqueeze(1))
+        flagged.append(found.get(CONSTANT, torch.zeros(len(chunk), dtype=torch.bool)))
+    assert int(torch.cat(flagged).sum()) == 256
+    for dtype in (torch.float32, torch.uint8):  # the same for integer frames
+        grey = torch.full((1, 3, 480, 640), 128, dtype=dtype) / (255 if dtype == torch.float32 else 1)
+        near = grey.clone()
+        near[0, 1, 200, 300] += 1 / 255 if dtype == torch.float32 else 1
+        for frame, constant in ((grey, True), (near, False)):
+            resized = resize_images(frame, (96, 96))
+            assert bool((resized.amin(dim=(-2, -1)) == resized.amax(dim=(-2, -1))).all()) is constant

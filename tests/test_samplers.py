@@ -104,24 +104,24 @@ def test_the_ddim_chunk_matches_the_golden_chunk_of_the_previous_code(policies):
         assert torch.equal(policy._sample(obs, initial_noise()), x)
 
 
-def gaussian_noise_prediction(policy: FDPPolicy, error: float = 0.0):
-    """The exact noise prediction of a Gaussian target, x0 ~ N(MU, SIGMA^2) per dimension:
-    ``E[eps | x_t] = sqrt(1 - a) (x_t - sqrt(a) MU) / (a SIGMA^2 + 1 - a)``, plus a smooth error of
+def gaussian_noise_prediction(policy: FDPPolicy, error: float = 0.0, mu: float = MU, sigma: float = SIGMA):
+    """The exact noise prediction of a Gaussian target, x0 ~ N(mu, sigma^2) per dimension:
+    ``E[eps | x_t] = sqrt(1 - a) (x_t - sqrt(a) mu) / (a sigma^2 + 1 - a)``, plus a smooth error of
     amplitude ``error`` (a trained network's is not exact)."""
     alphas_cumprod = policy.noise_scheduler.alphas_cumprod
 
     def predicted_noise(x, timesteps, context, modulations=None, residual_weight=None):
         a = alphas_cumprod[timesteps].view(-1, 1, 1)
-        exact = (1 - a).sqrt() * (x - a.sqrt() * MU) / (a * SIGMA**2 + 1 - a)
+        exact = (1 - a).sqrt() * (x - a.sqrt() * mu) / (a * sigma**2 + 1 - a)
         return exact + error * torch.sin(7 * x + timesteps.view(-1, 1, 1).float())
 
     return predicted_noise
 
 
-def gaussian_chunks(sampler: str, steps: int, error: float = 0.0) -> torch.Tensor:
+def gaussian_chunks(sampler: str, steps: int, error: float = 0.0, mu: float = MU, sigma: float = SIGMA) -> torch.Tensor:
     """64 chunks sampled by ``_sample`` over the Gaussian target's noise prediction."""
     policy = FDPPolicy(tiny_config(priority="prop,env-state", sampler=sampler, num_inference_steps=steps)).eval()
-    policy._predicted_noise = gaussian_noise_prediction(policy, error)
+    policy._predicted_noise = gaussian_noise_prediction(policy, error, mu, sigma)
     obs = policy._observations(observations(batch_size=64))
     with torch.no_grad():
         first = policy._sample(obs, initial_noise(64))
@@ -145,6 +145,33 @@ def test_few_multistep_steps_land_close_to_a_100_step_ddim_chunk(sampler, error)
         assert torch.isfinite(chunks).all()
         assert distance < 0.1 and distance < ddim_error / 2, (steps, float(distance), float(ddim_error))
         assert abs(chunks.std() - SIGMA) < 0.03 and abs(chunks.mean() - MU) < 0.02
+
+
+@pytest.mark.parametrize(("mu", "sigma"), [(1.2, 0.3), (2.0, 1.0)])
+def test_every_sampler_clips_as_ddim_so_many_steps_reach_many_step_ddim(mu, sigma):
+    """A target mostly outside [-1, 1] (x0 ~ N(mu, sigma^2), with a noise-prediction error of 0.01), so
+    that DDIM clips over a quarter of the clean-chunk estimates on its path (28% and 50%): 100 DPM-Solver++ / UniPC steps end within 0.05 of 100 DDIM
+    steps from the same noise, and their first-order step is DDIM's exactly. (Re-deriving the noise from
+    the clipped x0 for them alone, as before, ended 0.49 and 1.6 away.)"""
+    policy = with_sampler(FDPPolicy(tiny_config(priority="prop,env-state")).eval(), "ddim", 100)
+    predicted_noise = gaussian_noise_prediction(policy, 0.01, mu, sigma)
+    x, outside = initial_noise(64), []
+    for t in policy.sampler.timesteps:  # how often DDIM clips on its path
+        eps = predicted_noise(x, torch.full((64,), int(t)), None)
+        a = policy.sampler.alphas_cumprod[int(t)]
+        outside.append(float((((x - (1 - a).sqrt() * eps) / a.sqrt()).abs() > 1).float().mean()))
+        x = policy.sampler.step(eps, t, x).prev_sample
+    assert sum(outside) / len(outside) > 0.25  # of the estimates, over the steps
+    reference = gaussian_chunks("ddim", 100, 0.01, mu, sigma)
+    for sampler in MULTISTEP:
+        distance = float((gaussian_chunks(sampler, 100, 0.01, mu, sigma) - reference).abs().max())
+        assert distance < 0.05, (sampler, distance)
+    # One first-order DPM-Solver++ step from the same sample and noise prediction is DDIM's step.
+    ddim, dpm = make_sampler("ddim", policy.noise_scheduler, 100), make_sampler("dpm_solver", policy.noise_scheduler, 100)
+    dpm.register_to_config(solver_order=1)
+    x = 3 * initial_noise(8)
+    eps = predicted_noise(x, torch.full((8,), 99), None)
+    torch.testing.assert_close(dpm.step(eps, 99, x).prev_sample, ddim.step(eps, 99, x).prev_sample, rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("sampler", SAMPLERS)

@@ -233,15 +233,15 @@ def adopt_architecture(config) -> None:
     config.base_path, config.base_selection = base.source, "last"
 
 
-def load_base(policy: torch.nn.Module) -> None:
-    """Check ``policy.config`` against its base checkpoint and load the base's weights. The weights
-    then live in the policy: ``base_source`` records the checkpoint, ``base_path`` is cleared, so a
-    saved residual checkpoint is self-contained."""
+def load_base(policy: torch.nn.Module) -> str:
+    """Check ``policy.config`` against its base checkpoint and load the base's weights; returns the
+    checkpoint loaded. The config is left as it is (a second policy built from it loads the base too):
+    the policy saves its config self-contained (``FDPConfig.self_contained``)."""
     config = policy.config
     base = BaseCheckpoint.resolve(config.base_path)
     base.check_features(config)
     base.load_weights_into(policy)
-    config.base_source, config.base_path = base.source, None
+    return base.source
 
 
 def load_normalizer_stats(path_or_repo: str) -> dict[str, dict[str, torch.Tensor]]:

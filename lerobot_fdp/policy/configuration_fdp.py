@@ -526,6 +526,17 @@ class FDPConfig(PreTrainedConfig):
     def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
+    def self_contained(self, base_source: str | None) -> FDPConfig:
+        """This config as a checkpoint saves it once the base's weights live in the policy
+        (``base_source``, the checkpoint they came from; None: no base loaded): ``base_path`` cleared and
+        ``base_source`` recorded, so that loading the checkpoint needs no other file. A copy: ``self``
+        stays as built."""
+        if base_source is None:
+            return self
+        saved = copy.copy(self)
+        saved.base_path, saved.base_source = None, base_source
+        return saved
+
     def validate_features(self) -> None:
         """Resolve the priority against the features (and, in the residual phase, take the base's
         architecture); raises before any training step."""

@@ -108,9 +108,12 @@ class FDPPolicy(PreTrainedPolicy):
         levels = [{key: features[key] for key in keys} for keys in priority.levels[1 : config.n_residual_levels + 1]]
         self.frozen_residuals = nn.ModuleList(self._make_residual(level, action_dim) for level in levels[:-1])
         self.residual = self._make_residual(levels[-1], action_dim) if levels else None
+        # The checkpoint the base's weights were loaded from (None: a base, or a saved residual checkpoint,
+        # whose weights hold the base; its config records the source).
+        self.base_source: str | None = None
         if config.phase == "residual":
             if config.base_path is not None:  # else a saved residual checkpoint: the base is in its weights
-                load_base(self)
+                self.base_source = load_base(self)
             for frozen in (self.base, self.frozen_residuals):
                 frozen.requires_grad_(False)
                 frozen.eval()
@@ -381,8 +384,12 @@ class FDPPolicy(PreTrainedPolicy):
         """``model.safetensors`` holds the EMA weights; a trained policy adds its training state
         (``TRAINING_STATE_FILE``), except in a hub upload (``push_model_to_hub``: an inference
         artefact) and under FSDP (``state_dict`` given: the local parameters are shards)."""
-        with self._ema_weights():
-            super()._save_pretrained(save_directory, state_dict=state_dict)
+        config, self.config = self.config, self.config.self_contained(self.base_source)
+        try:
+            with self._ema_weights():
+                super()._save_pretrained(save_directory, state_dict=state_dict)
+        finally:
+            self.config = config
         if self._validation.history:  # the loss at this checkpoint's step, and the curve so far
             step = self._train_steps
             write_validation(save_directory, step, self._validation.at(step), self._validation.history)

@@ -20,7 +20,11 @@ from lerobot_fdp.policy.configuration_fdp import FDPConfig
 def resize_images(images: torch.Tensor, shape: tuple[int, int] | list[int]) -> torch.Tensor:
     """Images (..., C, H, W) resized to ``shape`` (h, w): bilinear with antialiasing (torchvision's
     ``Resize`` on tensors, as LeRobot's diffusion policy resizes). Same dtype out; an image already of
-    that size is returned as it is."""
+    that size is returned as it is.
+
+    A channel of one value over all its pixels comes out exactly that value: interpolation's rounding
+    leaves it off by about one ulp (a 0.5 frame as 0.49999997 to 0.50000006), which would make a camera
+    stuck on one colour look like a picture to the constant-frame check (``input_health``)."""
     height, width = (int(s) for s in shape)
     if tuple(images.shape[-2:]) == (height, width):
         return images
@@ -28,6 +32,8 @@ def resize_images(images: torch.Tensor, shape: tuple[int, int] | list[int]) -> t
     flat = images.reshape(-1, channels, rows, columns)
     floating = flat if flat.is_floating_point() else flat.float()
     resized = F.interpolate(floating, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
+    low, high = floating.amin(dim=(-2, -1), keepdim=True), floating.amax(dim=(-2, -1), keepdim=True)  # (N, C, 1, 1)
+    resized = torch.where(low == high, low, resized)  # (N, C, h, w)
     if not flat.is_floating_point():
         info = torch.iinfo(flat.dtype)
         resized = resized.round().clamp(info.min, info.max).to(flat.dtype)

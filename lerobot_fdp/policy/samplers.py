@@ -10,10 +10,17 @@ which reach DDIM's quality in fewer steps; three small additions fit them to FDP
 - a multistep scheduler keeps a history of its last predictions; it restarts whenever it is given a
   chunk's first timestep, so that the same object samples chunk after chunk (``policy.sampler.step``
   in a plain loop over ``policy.sampler.timesteps``, as for DDIM);
-- DDIM clips each step's predicted clean chunk ``x0`` to ``clip_sample_range`` (the training
-  scheduler's ``clip_sample``); the multistep schedulers have no such option (only dynamic
-  thresholding, which rescales), so their noise prediction is replaced by the one whose ``x0`` is
-  clipped: ``eps = (x_t - sqrt(a_t) clip(x0)) / sqrt(1 - a_t)``, the same rewrite DDIM makes.
+- every sampler clips as DDIM does (``clip_x0``). DDIM (``clip_sample``, diffusers'
+  ``use_clipped_model_output=False``, as in Chi et al.'s and LeRobot's diffusion policies) steps
+  from the clipped clean chunk ``clip(x0)`` along the network's *raw* noise prediction:
+  ``x_prev = sqrt(a_prev) clip(x0) + sqrt(1 - a_prev) eps``. The multistep schedulers read only
+  ``x0`` (computed from the sample and ``eps``), so each is handed the same pair: the raw ``eps``
+  and the sample moved to where it implies ``clip(x0)``,
+  ``x_t + sqrt(a_t) (clip(x0) - x0)``; a first-order step from there is exactly DDIM's. Re-deriving
+  the noise from ``clip(x0)`` instead (``use_clipped_model_output=True``, diffusers' thresholding of
+  the multistep solvers) is another sampler: where ``x0`` leaves the range it ends elsewhere. DDIM's
+  clip moves the sample at every step, whatever the step size, so where the clipped dynamics are not
+  smooth higher-order steps need not track DDIM's (docs/inference.md).
 
 Both predict ``x0`` with ``a_t = alphas_cumprod[t]`` and end on ``x0`` (``final_sigmas_type="zero"``),
 so real-time chunking's inpainting (``chunk_inpainting``, which rewrites the noise prediction the
@@ -32,12 +39,13 @@ SAMPLERS = ("ddim", "dpm_solver", "unipc")
 MIN_ALPHA_CUMPROD = 0.02
 
 
-def clipped_noise(eps: Tensor, x: Tensor, alpha_cumprod: Tensor, clip_range: float) -> Tensor:
-    """The noise prediction whose implied clean chunk is clipped to ``[-clip_range, clip_range]``.
-    eps, x: (B, H, A); alpha_cumprod: the step's scalar cumulative alpha."""
-    sqrt_alpha, sqrt_one_minus = alpha_cumprod.sqrt(), (1 - alpha_cumprod).sqrt()
-    x0 = ((x - sqrt_one_minus * eps) / sqrt_alpha).clamp(-clip_range, clip_range)  # (B, H, A)
-    return (x - sqrt_alpha * x0) / sqrt_one_minus  # (B, H, A)
+def clip_x0(eps: Tensor, x: Tensor, alpha_cumprod: Tensor, clip_range: float) -> Tensor:
+    """DDIM's clipping rule as a sample for a solver that reads ``x0`` from (sample, ``eps``): ``x`` moved by
+    ``sqrt(a_t) (clip(x0) - x0)``, so that with the raw ``eps`` it implies the clipped clean chunk.
+    eps, x: (B, H, A); alpha_cumprod: the step's scalar cumulative alpha. Returns (B, H, A)."""
+    sqrt_alpha = alpha_cumprod.sqrt()
+    x0 = (x - (1 - alpha_cumprod).sqrt() * eps) / sqrt_alpha  # (B, H, A)
+    return x + sqrt_alpha * (x0.clamp(-clip_range, clip_range) - x0)  # (B, H, A)
 
 
 def chunk_timesteps(alphas_cumprod: Tensor, num_inference_steps: int) -> np.ndarray:
@@ -83,13 +91,17 @@ class _ChunkSampling:
         self.timesteps = torch.from_numpy(timesteps).to(device=device)
         self.num_inference_steps = len(timesteps)
 
+    clip_shift: Tensor | float = 0.0  # this step's move of the sample (clip_x0 - sample)
+
     def step(self, model_output: Tensor, timestep, sample: Tensor, *args, **kwargs):
         kwargs.pop("generator", None)  # both are deterministic (LeRobot's diffusion passes one; UniPC takes none)
         if int(timestep) == int(self.timesteps[0]):  # a new chunk: forget the previous one's history
             self.set_timesteps(self.num_inference_steps)
+        self.clip_shift = 0.0
         if self.clip_range is not None:
             alpha_cumprod = self.alphas_cumprod[int(timestep)].to(device=sample.device, dtype=sample.dtype)
-            model_output = clipped_noise(model_output, sample, alpha_cumprod, self.clip_range)
+            clipped = clip_x0(model_output, sample, alpha_cumprod, self.clip_range)
+            sample, self.clip_shift = clipped, clipped - sample
         return super().step(model_output, timestep, sample, *args, **kwargs)
 
 
@@ -98,7 +110,13 @@ class DPMSolverChunkScheduler(_ChunkSampling, DPMSolverMultistepScheduler):
 
 
 class UniPCChunkScheduler(_ChunkSampling, UniPCMultistepScheduler):
-    """UniPC (bh2 predictor-corrector) sampling one chunk per timestep sweep (``_ChunkSampling``)."""
+    """UniPC (bh2 predictor-corrector) sampling one chunk per timestep sweep (``_ChunkSampling``).
+
+    UniPC's corrector replaces the sample it is given by one recomputed from the previous step's, so
+    the clipping's move of the sample (``clip_shift``) is applied to the corrected sample too."""
+
+    def multistep_uni_c_bh_update(self, *args, **kwargs) -> Tensor:
+        return super().multistep_uni_c_bh_update(*args, **kwargs) + self.clip_shift
 
 
 def make_sampler(sampler: str, noise_scheduler: DDPMScheduler, num_inference_steps: int):

@@ -1,6 +1,8 @@
 """A LeRobot env type for the tests: the scene of ``conftest.write_dataset``, whose camera shows one
 uniform colour (its brightness follows the state), so that ``lerobot-eval`` can roll out a policy
-trained on that dataset. ``--env.black=true`` turns the camera black (a failed camera).
+trained on that dataset. ``--env.black=true`` turns the camera black (a failed camera);
+``--env.stuck=L`` holds it on brightness ``L`` in [0, 1] (a camera stuck on one colour);
+``--env.height`` / ``--env.width``: the camera's size (32x32 by default).
 
 Loaded by LeRobot's CLIs with ``--env.discover_packages_path=uniform_scene_env`` (``tests/`` on
 ``PYTHONPATH``); ``--env.type=fdp_test_uniform_scene``.
@@ -22,11 +24,13 @@ STATE_DIM, ENV_DIM, ACTION_DIM, SIZE = 5, 4, 3, 32
 class UniformSceneEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, episode_length: int = 12, black: bool = False):
-        self.episode_length, self.black = episode_length, black
+    def __init__(self, episode_length: int = 12, black: bool = False, stuck: float | None = None,
+                 height: int = SIZE, width: int = SIZE):
+        self.episode_length, self.stuck = episode_length, 0.0 if black else stuck
+        self.height, self.width = height, width
         self.render_mode = "rgb_array"
         self.observation_space = gym.spaces.Dict({
-            "pixels": gym.spaces.Dict({"top": gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8)}),
+            "pixels": gym.spaces.Dict({"top": gym.spaces.Box(0, 255, (height, width, 3), np.uint8)}),
             "agent_pos": gym.spaces.Box(-1, 1, (STATE_DIM,), np.float32),
             "environment_state": gym.spaces.Box(-1, 1, (ENV_DIM,), np.float32),
         })
@@ -35,8 +39,8 @@ class UniformSceneEnv(gym.Env):
 
     def _observation(self):
         state = np.sin(self.phase + 0.2 * self.t + np.arange(STATE_DIM)).astype(np.float32)
-        brightness = 0.0 if self.black else np.clip(0.5 + 0.4 * state[0], 0, 1)
-        self.frame = np.full((SIZE, SIZE, 3), int(255 * brightness), dtype=np.uint8)
+        brightness = np.clip(0.5 + 0.4 * state[0], 0, 1) if self.stuck is None else self.stuck
+        self.frame = np.full((self.height, self.width, 3), int(255 * brightness), dtype=np.uint8)
         env_state = np.cos(self.phase + 0.1 * self.t + np.arange(ENV_DIM)).astype(np.float32)
         return {"pixels": {"top": self.frame}, "agent_pos": state, "environment_state": env_state}
 
@@ -61,6 +65,9 @@ class UniformSceneEnvConfig(EnvConfig):
     fps: int = 10
     episode_length: int = 12
     black: bool = False
+    stuck: float | None = None
+    height: int = SIZE
+    width: int = SIZE
     features: dict[str, PolicyFeature] = field(default_factory=lambda: {
         ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
         "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
@@ -72,9 +79,13 @@ class UniformSceneEnvConfig(EnvConfig):
         "pixels/top": "observation.images.top",
     })
 
+    def __post_init__(self):
+        self.features["pixels/top"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.height, self.width, 3))
+
     @property
     def gym_kwargs(self) -> dict:
-        return {"episode_length": self.episode_length, "black": self.black}
+        return {"episode_length": self.episode_length, "black": self.black, "stuck": self.stuck,
+                "height": self.height, "width": self.width}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
         kwargs = self.gym_kwargs
