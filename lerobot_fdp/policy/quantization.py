@@ -11,11 +11,12 @@ than float32 on this CPU, so dynamic quantisation is the one used.
 The float32 weights stay the policy's parameters: ``state_dict``, ``save_pretrained``, training and
 the EMA never see int8, and nothing is quantised outside sampling. The int8 copies are rebuilt when
 the float32 weights change (an optimizer step, ``load_state_dict``, ``.to()``, the EMA swap), so they
-never go stale. Quantised: every Linear the denoising loop runs (the DiTs' blocks, final layers,
-action embeddings and AdaLN modulations; the block-wise residual's blocks, action embedding and
-zero layers); not the observation encoders, the block-wise tokenizer or the conditioning
-embedding, which run once per chunk and gain nothing from it, nor the small timestep MLPs
-(``FLOAT32_MODULES``).
+never go stale; a policy moved off the CPU (LeRobot's policy server moves it to ``--policy_device``)
+raises at its next chunk instead of quantising weights that int8 does not run on. Quantised: every
+Linear the denoising loop runs (the DiTs' blocks, final layers, action embeddings and AdaLN
+modulations; the block-wise residual's blocks, action embedding and zero layers); not the
+observation encoders, the block-wise tokenizer or the conditioning embedding, which run once per
+chunk and gain nothing from it, nor the small timestep MLPs (``FLOAT32_MODULES``).
 """
 
 from __future__ import annotations
@@ -121,8 +122,23 @@ class Int8Inference:
         tensors = [t for linear in linears.values() for t in (linear.weight, linear.bias) if t is not None]
         return getattr(policy, "_ema_active", None), tuple((t.data_ptr(), t._version) for t in tensors)
 
+    @staticmethod
+    def _check_on_cpu(linears: dict[str, nn.Linear]) -> None:
+        """int8 copies are built from CPU weights only: a policy moved elsewhere after loading (LeRobot's
+        policy server moves it to the client's --policy_device) raises, naming both."""
+        for name, linear in linears.items():
+            device = linear.weight.device
+            if device.type != "cpu":
+                raise RuntimeError(
+                    f"--policy.inference_quantization=int8 runs on a CPU only, but the policy's weights are on "
+                    f"{device} ({name}.weight), moved there after loading (e.g. by LeRobot's policy server, "
+                    f"--policy_device={device.type}): keep the policy on the CPU (--policy_device=cpu), or load "
+                    "it with --policy.inference_quantization=none."
+                )
+
     def _refresh(self, policy: nn.Module) -> None:
         linears = denoising_linears(policy)
+        self._check_on_cpu(linears)  # every chunk: a move to another device rebuilds nothing unchecked
         state = self._state(policy, linears)
         if state != self._fingerprint:
             with torch.no_grad():
