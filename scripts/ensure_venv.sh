@@ -1,9 +1,17 @@
 #!/usr/bin/env bash
-# Create .venv (Python >= 3.12) and install the project with its test extras at the tested versions of
-# constraints.txt, when missing or when pyproject.toml or constraints.txt changed since the last install.
-# Prints the venv's python path on stdout.
+# Create .venv (Python >= 3.12) and install the project with the extras EXTRAS (default: test) at the tested
+# versions of constraints.txt, when missing or when pyproject.toml or constraints.txt changed since the last
+# install. Prints the venv's python path on stdout.
+#   bash scripts/ensure_venv.sh        # ./test.sh: '.[test]' (franky-control: Linux x86_64 only)
+#   bash scripts/ensure_venv.sh sim    # ./demo.sh: '.[sim]', which installs on Linux x86_64/ARM and macOS
+# A venv installed with the test extras holds the sim ones too, so it serves the demo as it is.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
+extras=${1:-test}
+case "$extras" in
+    test | sim) ;;
+    *) echo "scripts/ensure_venv.sh: EXTRAS is 'test' or 'sim', not '$extras'" >&2; exit 2 ;;
+esac
 
 find_python() {
     local candidate
@@ -18,16 +26,21 @@ find_python() {
     return 1
 }
 
-stamp=.venv/.installed-$(cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
+sha1() { if command -v sha1sum >/dev/null; then sha1sum; else shasum -a 1; fi; }  # macOS has shasum
+hash=$(cat pyproject.toml constraints.txt | sha1 | cut -c1-12)
+stamp=.venv/.installed-$hash-$extras
+if [ ! -f "$stamp" ] && [ -f ".venv/.installed-$hash-test" ]; then
+    stamp=.venv/.installed-$hash-test  # the test extras include sim
+fi
 if [ ! -x .venv/bin/python ]; then
     python=$(find_python)
     echo "Creating .venv with $python" >&2
     "$python" -m venv .venv
 fi
 if [ ! -f "$stamp" ]; then
-    echo "Installing lerobot_policy_fdp[test] (constraints.txt) into .venv (first run downloads torch, a few minutes)" >&2
+    echo "Installing lerobot_policy_fdp[$extras] (constraints.txt) into .venv (first run downloads torch, a few minutes)" >&2
     .venv/bin/python -m pip install -q --upgrade pip >&2
-    .venv/bin/python -m pip install -q -e ".[test]" -c constraints.txt >&2
+    .venv/bin/python -m pip install -q -e ".[$extras]" -c constraints.txt >&2
     rm -f .venv/.installed-*
     touch "$stamp"
 fi

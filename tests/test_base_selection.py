@@ -111,3 +111,31 @@ def test_lerobot_train_refuses_a_schedule_with_unvalidated_checkpoints_before_tr
     assert result.returncode != 0
     assert "--save_freq=4 is not a multiple of --eval_steps=3" in result.stderr
     assert not (out / "checkpoints").exists()
+
+
+def test_a_run_folder_as_base_path_takes_its_last_checkpoint_and_logs_it(tmp_path, caplog):
+    """``--policy.base_path=outputs/arm_base`` (a run folder, as docs/training.md writes it) with the default
+    ``base_selection=last``: the checkpoint ``checkpoints/last`` links to, named in the log."""
+    from safetensors.torch import load_file
+
+    from lerobot_fdp.policy.base_checkpoint import BaseCheckpoint
+
+    run = tmp_path / "arm_base"
+    for seed, step in enumerate(("000002", "000004")):
+        torch.manual_seed(seed)
+        FDPPolicy(tiny_config(priority="prop>vision,env-state")).save_pretrained(
+            run / "checkpoints" / step / "pretrained_model")
+    (run / "checkpoints" / "last").symlink_to("000004")  # as lerobot-train links it
+    chosen = run / "checkpoints" / "000004" / "pretrained_model"
+    with caplog.at_level("INFO"):
+        assert BaseCheckpoint.resolve(str(run)).source == str(chosen)
+        policy = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(run)))
+    assert f"taking its last checkpoint, {chosen}" in caplog.text
+    assert policy.base_source == str(chosen)
+    saved = {k.removeprefix("base."): v for k, v in load_file(chosen / "model.safetensors").items()
+             if k.startswith("base.")}
+    assert saved and all(torch.equal(v, policy.base.state_dict()[k]) for k, v in saved.items())
+    # A folder that is neither a checkpoint nor a run still says where it looked.
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"holds no config.json .*checkpoints/last/pretrained_model"):
+        BaseCheckpoint.resolve(str(tmp_path / "empty"))

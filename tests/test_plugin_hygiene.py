@@ -112,18 +112,44 @@ def test_a_renderer_the_user_chose_is_kept(no_renderer_chosen, monkeypatch):
     assert mujoco_gl.choose_mujoco_gl() == "osmesa" and os.environ["MUJOCO_GL"] == "osmesa"
 
 
-@pytest.mark.parametrize("host", ["darwin", "win32", "linux without libEGL", "mujoco already imported"])
-def test_mujocos_default_is_left_elsewhere(no_renderer_chosen, monkeypatch, host):
-    if host == "linux without libEGL":
-        def no_egl(name):
+def test_the_renderer_is_osmesa_on_linux_without_libegl(no_renderer_chosen, monkeypatch):
+    def osmesa_only(name):
+        if not name.startswith("libOSMesa"):
             raise OSError(f"{name}: cannot open shared object file")
 
-        monkeypatch.setattr(mujoco_gl.ctypes, "CDLL", no_egl)
+    monkeypatch.setattr(mujoco_gl.ctypes, "CDLL", osmesa_only)
+    assert mujoco_gl.choose_mujoco_gl() == "osmesa" and os.environ["MUJOCO_GL"] == "osmesa"
+
+
+@pytest.mark.parametrize("host", ["darwin", "win32", "linux without libEGL or libOSMesa", "mujoco already imported"])
+def test_mujocos_default_is_left_elsewhere(no_renderer_chosen, monkeypatch, host):
+    if host == "linux without libEGL or libOSMesa":
+        def no_gl(name):
+            raise OSError(f"{name}: cannot open shared object file")
+
+        monkeypatch.setattr(mujoco_gl.ctypes, "CDLL", no_gl)
     elif host == "mujoco already imported":
         monkeypatch.setitem(sys.modules, "mujoco", object())
     else:
         monkeypatch.setattr(sys, "platform", host)
     assert mujoco_gl.choose_mujoco_gl() is None and "MUJOCO_GL" not in os.environ
+
+
+def test_the_shell_scripts_get_the_choice_from_the_module_without_importing_the_package():
+    """``./demo.sh`` and ``./test.sh`` export what ``python -P lerobot_fdp/envs/mujoco_gl.py`` prints: the
+    host's backend when MUJOCO_GL is unset (EGL on this Linux host), the user's when set."""
+    script = Path(mujoco_gl.__file__)
+    env = {key: value for key, value in ENV.items() if key != "MUJOCO_GL"}
+    for user_choice, printed in ((None, "egl"), ("glfw", "glfw")):
+        run_env = env if user_choice is None else {**env, "MUJOCO_GL": user_choice}
+        result = subprocess.run([sys.executable, "-P", "-X", "importtime", str(script)], capture_output=True,
+                                text=True, env=run_env, timeout=60, check=True)
+        assert result.stdout == printed + "\n"
+        assert "lerobot_fdp" not in result.stderr and "torch" not in result.stderr  # no package import
+    root = TESTS.parent
+    for shell_script in ("demo.sh", "test.sh"):
+        text = (root / shell_script).read_text()
+        assert "lerobot_fdp/envs/mujoco_gl.py" in text and "MUJOCO_GL:-egl" not in text, shell_script
 
 
 def write_state_dataset(root: Path) -> Path:

@@ -3,8 +3,9 @@
 A residual-phase ``FDPConfig`` names its base with ``base_path``. This module
 
 1. resolves it to a checkpoint folder (``BaseCheckpoint.resolve``): a ``pretrained_model`` folder
-   or the folder above it (``out/checkpoints/last``), a ``lerobot-train`` run folder whose
-   checkpoint with the lowest held-out loss is taken (``base_selection=validation``), or a hub id;
+   or the folder above it (``out/checkpoints/last``), a ``lerobot-train`` run folder whose last
+   checkpoint is taken (``base_selection=last``, the default) or the one with the lowest held-out
+   loss (``base_selection=validation``), or a hub id; the checkpoint taken from a run folder is logged;
 2. adopts the base's architecture and normalisation mapping into the config, refusing explicit
    values that disagree (``adopt_architecture``, run when the dataset window or the policy is first
    built);
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +35,13 @@ import torch
 from huggingface_hub import snapshot_download
 from lerobot.configs import PreTrainedConfig, parser
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
-from lerobot.utils.constants import ACTION, POLICY_PREPROCESSOR_DEFAULT_NAME
+from lerobot.utils.constants import (
+    ACTION,
+    CHECKPOINTS_DIR,
+    LAST_CHECKPOINT_LINK,
+    POLICY_PREPROCESSOR_DEFAULT_NAME,
+    PRETRAINED_MODEL_DIR,
+)
 from safetensors.torch import load_file
 
 from lerobot_fdp.policy.validation import best_checkpoint
@@ -67,16 +75,41 @@ BASE_DEFINED_FIELDS = (
 )
 
 
+def last_checkpoint_of_run(path_or_repo: str) -> str | None:
+    """The ``pretrained_model`` folder of a ``lerobot-train`` run folder's last checkpoint
+    (``run/checkpoints/last``, named by the numbered step it links to), or None when ``path_or_repo``
+    is not a run folder (a checkpoint folder, a hub id). Logs the checkpoint taken."""
+    path = Path(path_or_repo).expanduser()
+    last = path / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
+    if any((folder / CONFIG_NAME).is_file() for folder in (path, path / PRETRAINED_MODEL_DIR)):
+        return None  # a checkpoint folder itself
+    if not (last / PRETRAINED_MODEL_DIR / CONFIG_NAME).is_file():
+        return None
+    if last.is_symlink() and not Path(os.readlink(last)).is_absolute():  # LeRobot links `last` to a step
+        last = last.parent / os.readlink(last)
+    chosen = last / PRETRAINED_MODEL_DIR
+    logging.info(
+        "FDP base checkpoint: --policy.base_path='%s' is a lerobot-train run folder: taking its last checkpoint, "
+        "%s (--policy.base_selection=validation takes the one with the lowest held-out loss).",
+        path_or_repo,
+        chosen,
+    )
+    return str(chosen)
+
+
 def resolve_checkpoint_dir(path_or_repo: str, marker: str = CONFIG_NAME) -> Path:
     """The folder holding ``marker`` for a local checkpoint folder (``out/checkpoints/last`` or its
-    ``pretrained_model``) or a hub repo id (downloaded to the cache)."""
+    ``pretrained_model``), a ``lerobot-train`` run folder (its last checkpoint) or a hub repo id
+    (downloaded to the cache)."""
     path = Path(path_or_repo).expanduser()
     if path.is_dir():
-        for candidate in (path, path / "pretrained_model"):
+        last_of_run = path / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK / PRETRAINED_MODEL_DIR
+        for candidate in (path, path / PRETRAINED_MODEL_DIR, last_of_run):
             if (candidate / marker).is_file():
                 return candidate
         raise FileNotFoundError(
-            f"--policy.base_path='{path_or_repo}' holds no {marker} (looked in it and in its pretrained_model/)."
+            f"--policy.base_path='{path_or_repo}' holds no {marker} (looked in it, in its pretrained_model/ and, "
+            f"as a lerobot-train run folder, in its checkpoints/last/pretrained_model/)."
         )
     if path.exists() or "/" not in path_or_repo or path_or_repo.startswith((".", "/", "~")):
         raise FileNotFoundError(
@@ -101,7 +134,10 @@ class BaseCheckpoint:
 
     @classmethod
     def resolve(cls, base_path: str, selection: str = "last") -> BaseCheckpoint:
-        source = str(best_checkpoint(base_path)) if selection == "validation" else str(base_path)
+        if selection == "validation":
+            source = str(best_checkpoint(base_path))
+        else:  # a run folder: its last checkpoint, named concretely so that later reads take the same one
+            source = last_checkpoint_of_run(str(base_path)) or str(base_path)
         directory = resolve_checkpoint_dir(source)
         config = PreTrainedConfig.from_pretrained(directory)
         if config.type != "fdp":

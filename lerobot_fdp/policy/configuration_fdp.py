@@ -115,10 +115,12 @@ class FDPConfig(PreTrainedConfig):
             tokens onto the base's action tokens, ``conv`` (token-mixing 1x1 conv) or ``linear``.
         base_path: Residual phase: the base checkpoint (for a chain, the previous level's
             checkpoint). A checkpoint folder (``.../pretrained_model``, ``out/checkpoints/last``), a
-            ``lerobot-train`` run folder with ``base_selection=validation``, or a hub repo id.
+            ``lerobot-train`` run folder (``out``: its last checkpoint, or with ``base_selection=validation``
+            the one with the lowest held-out loss), or a hub repo id.
         base_source: Where the base came from, recorded once its weights live inside this policy (a
             saved residual checkpoint no longer needs ``base_path``). Set by the policy, not by users.
-        base_selection: ``last``: ``base_path`` is the checkpoint to use; ``validation``: ``base_path``
+        base_selection: ``last``: ``base_path`` is the checkpoint to use (a run folder's
+            ``checkpoints/last``, named in the log); ``validation``: ``base_path``
             is a base run trained with ``--dataset.eval_split`` and ``--eval_steps``, and its
             checkpoint with the lowest held-out loss is taken.
         poco_weight: PoCo's weight on the second model's noise prediction.
