@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
-from huggingface_hub import HfApi, RepoUrl
+from huggingface_hub import HfApi, ModelCard, RepoUrl
 
 RECORD = Path(sys.argv[1])
 CALLS: list[dict] = []
@@ -48,6 +48,8 @@ def upload_folder(self, *, repo_id, folder_path, allow_patterns=None, **kwargs):
 
 HfApi.create_repo = create_repo
 HfApi.upload_folder = upload_folder
+# LeRobot's main branch (0.6.2) validates the model card it renders with the Hub's YAML endpoint (a request).
+ModelCard.validate = lambda self, *args, **kwargs: None
 
 if __name__ == "__main__":
     command = sys.argv[2]

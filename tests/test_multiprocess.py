@@ -173,7 +173,9 @@ def train(dataset, output_dir, processes: int, *flags):
     result = run_process_tree(command, timeout=400, env=ENV)
     assert result.returncode == 0, result.stderr[-4000:]
     log = result.stdout + result.stderr
-    assert f"Effective batch size: {GLOBAL_BATCH // processes} x {processes} = {GLOBAL_BATCH}" in log
+    # LeRobot 0.6.1's "4 x 2 = 8"; its main branch's "4 x 2 dp workers x 1 grad accum = 8 (topology: ...)"
+    effective = rf"Effective batch size: {GLOBAL_BATCH // processes} x {processes}( dp workers x 1 grad accum)? = "
+    assert re.search(effective + rf"{GLOBAL_BATCH}\b", log), log[-4000:]
     return log
 
 

@@ -91,8 +91,13 @@ def test_a_hub_upload_leaves_the_training_state_out(tmp_path, monkeypatch):
         or SimpleNamespace(repo_url=RepoUrl("https://huggingface.co/someone/fdp")),
     )
     policy = trained(FDPPolicy(tiny_config(priority="prop>vision", repo_id="someone/fdp")))
-    cfg = SimpleNamespace(dataset=SimpleNamespace(repo_id="local/tiny"), save_pretrained=lambda path: None)
-    policy.push_model_to_hub(cfg)
+    import lerobot.common.train_utils as train_utils
+
+    if hasattr(train_utils, "publish_trained_model"):  # after 0.6.1: what lerobot-train calls, push_to_hub
+        policy.push_to_hub("someone/fdp")
+    else:  # LeRobot 0.6.1's lerobot-train --policy.push_to_hub
+        cfg = SimpleNamespace(dataset=SimpleNamespace(repo_id="local/tiny"), save_pretrained=lambda path: None)
+        policy.push_model_to_hub(cfg)
     assert "model.safetensors" in uploaded and TRAINING_STATE_FILE not in uploaded
     policy.save_pretrained(tmp_path / "ckpt")  # a checkpoint still holds it
     assert (tmp_path / "ckpt" / TRAINING_STATE_FILE).is_file()

@@ -16,7 +16,8 @@ every process and DataLoader worker on 1M frames (three keys), where the view re
 0.3-1.4 ms, no slower than LeRobot's own query (1.9-6.1 ms; two runs of ``benchmarks/delta_query_cache.py``
 on a shared 2-core machine). Installed for runs that train an FDP policy (when an ``FDPConfig`` is
 constructed, which ``lerobot-train`` does before it builds the dataset), never by ``import lerobot_fdp``
-alone, and only on LeRobot 0.6.1 (:mod:`lerobot_fdp.lerobot_version`); set
+alone, and only where LeRobot's method is the one it was read from (0.6.1, and main at 0.6.2:
+:mod:`lerobot_fdp.lerobot_version`); set
 ``LEROBOT_FDP_LEROBOT_DELTA_QUERY=0`` to keep LeRobot's own method. ``docs/lerobot-fixes.md``.
 """
 
@@ -68,8 +69,9 @@ def query_hf_dataset(self: DatasetReader, query_indices: dict[str, list[int]]) -
 
 def install() -> bool:
     """Replace ``DatasetReader._query_hf_dataset`` (idempotent). False, with LeRobot's method kept, when
-    switched off by the environment or on a LeRobot release other than the one it was written for."""
-    if os.environ.get(ENV_SWITCH, "1") == "0" or not fixes_apply(__name__):
+    switched off by the environment, on a LeRobot release it was not checked on, or where LeRobot's method is
+    not the code it was read from (``lerobot_version.fixes_apply``)."""
+    if os.environ.get(ENV_SWITCH, "1") == "0" or not fixes_apply(__name__, _lerobot_query_hf_dataset):
         uninstall()
         return False
     DatasetReader._query_hf_dataset = query_hf_dataset

@@ -14,7 +14,8 @@ at its first resumed batch; ``tests/test_resume.py`` resumed inside epoch 0, whe
 state, so its order is unchanged; a resumed one now continues the uninterrupted run's order sample for
 sample (``tests/test_resume_epoch.py``, and bit-exact weights across an epoch boundary in
 ``tests/test_resume.py``). Installed for runs that train an FDP policy (when an ``FDPConfig`` is
-constructed), never by ``import lerobot_fdp`` alone, and only on LeRobot 0.6.1; set
+constructed), never by ``import lerobot_fdp`` alone, and only where LeRobot's sampler is the code it was
+read from (0.6.1, and main at 0.6.2: :mod:`lerobot_fdp.lerobot_version`); set
 ``LEROBOT_FDP_LEROBOT_RESUME_EPOCH=0`` to keep LeRobot's methods (``docs/lerobot-fixes.md``). The other half of #4692 (with several
 processes, accelerate pads an uneven last batch from the start of the sliced epoch) is not addressed.
 """
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import os
 
-from lerobot.datasets.sampler import EpisodeAwareSampler
+from lerobot.datasets.sampler import EpisodeAwareSampler, compute_sampler_state
 
 from lerobot_fdp.lerobot_version import fixes_apply
 
@@ -45,8 +46,9 @@ def set_epoch(self: EpisodeAwareSampler, epoch: int) -> None:
 
 def install() -> bool:
     """Patch ``EpisodeAwareSampler`` (idempotent). False, with LeRobot's methods kept, when switched off
-    by the environment or on a LeRobot release other than the one it was written for."""
-    if os.environ.get(ENV_SWITCH, "1") == "0" or not fixes_apply(__name__):
+    by the environment, on a LeRobot release it was not checked on, or where LeRobot's sampler is not the
+    code it was read from (``lerobot_version.fixes_apply``)."""
+    if os.environ.get(ENV_SWITCH, "1") == "0" or not fixes_apply(__name__, EpisodeAwareSampler, compute_sampler_state):
         uninstall()
         return False
     EpisodeAwareSampler.load_state_dict = load_state_dict

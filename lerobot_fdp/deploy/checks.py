@@ -1,7 +1,9 @@
 """What the policy server and the robot client refuse before any episode starts.
 
 Both reach into LeRobot's async-inference internals (``SUPPORTED_POLICIES``, ``PolicyServer`` and
-``RobotClient`` methods), so both run only on the LeRobot version they were written and tested for.
+``RobotClient`` methods), so both run only on the LeRobot versions they were checked and tested on
+(``TESTED_LEROBOT_VERSIONS``: 0.6.1, and main at 0.6.2, whose ``async_inference`` has 0.6.1's server, policy
+gate and ``RobotClient`` class; ``docs/lerobot-versions.md``).
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ import ipaddress
 import json
 from pathlib import Path
 
-from lerobot_fdp.lerobot_version import TESTED_LEROBOT_VERSION
+from lerobot_fdp.lerobot_version import TESTED_LEROBOT_VERSION, TESTED_LEROBOT_VERSIONS
 
 CONFIG_NAME = "config.json"  # what PreTrainedPolicy.save_pretrained writes next to the weights
 ASYNC_EXTRA_HINT = "pip install 'lerobot_policy_fdp[async]'"
@@ -36,16 +38,16 @@ def start_async_command(program: str) -> None:
 
 
 def check_lerobot_version(program: str, installed: str | None = None) -> None:
-    """Raise RuntimeError naming both versions unless LeRobot is ``TESTED_LEROBOT_VERSION``."""
+    """Raise RuntimeError naming both versions unless LeRobot is one of ``TESTED_LEROBOT_VERSIONS``."""
     if installed is None:
         import lerobot
 
         installed = lerobot.__version__
-    if installed != TESTED_LEROBOT_VERSION:
+    if installed not in TESTED_LEROBOT_VERSIONS:
         raise RuntimeError(
             f"{program} was written for LeRobot {TESTED_LEROBOT_VERSION}, but LeRobot {installed} is installed: "
-            f"it relies on LeRobot {TESTED_LEROBOT_VERSION}'s async-inference internals, which {installed} may "
-            f"not share. Install lerobot=={TESTED_LEROBOT_VERSION}."
+            f"it relies on LeRobot's async-inference internals, checked on LeRobot {', '.join(TESTED_LEROBOT_VERSIONS)} "
+            f"only, which {installed} may not share. Install lerobot=={TESTED_LEROBOT_VERSION}."
         )
 
 

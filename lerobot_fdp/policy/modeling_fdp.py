@@ -37,6 +37,7 @@ from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix, chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.draws import crop_generator, frame_keys, training_draws, validation_draws
 from lerobot_fdp.policy.input_health import ConstantFrames, InputMonitor
+from lerobot_fdp.policy.lerobot_api import check_train_flags, save_lerobot_weights, whole_state, writes_files
 from lerobot_fdp.policy.model_card import build_model_card
 from lerobot_fdp.policy.process_group import hold_default_process_group
 from lerobot_fdp.policy.quantization import Int8Inference
@@ -67,6 +68,7 @@ class FDPPolicy(PreTrainedPolicy):
         refuse_generic_fine_tuning(config, kwargs.get("dataset_stats"))
         if kwargs.get("dataset_stats") is not None:  # a lerobot-train run: refuse before its first step
             check_validation_schedule(*_train_schedule())
+            check_train_flags()  # LeRobot's --ema.enable, sharding, gradient accumulation (after 0.6.1)
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -382,26 +384,41 @@ class FDPPolicy(PreTrainedPolicy):
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         """``model.safetensors`` holds the EMA weights; a trained policy adds its training state
-        (``TRAINING_STATE_FILE``), except in a hub upload (``push_model_to_hub``: an inference
-        artefact) and under FSDP (``state_dict`` given: the local parameters are shards)."""
+        (``TRAINING_STATE_FILE``), except in a hub upload (``push_to_hub``, ``push_model_to_hub``: an
+        inference artefact) and under FSDP (the local parameters are shards). ``state_dict``: LeRobot
+        0.6.1's (``lerobot_api``: later LeRobot saves as every process calls it, the main one writing)."""
         config, self.config = self.config, self.config.self_contained(self.base_source)
         try:
             with self._ema_weights():
-                super()._save_pretrained(save_directory, state_dict=state_dict)
+                save_lerobot_weights(super()._save_pretrained, save_directory, state_dict)
         finally:
             self.config = config
+        if not writes_files():
+            return
         if self._validation.history:  # the loss at this checkpoint's step, and the curve so far
             step = self._train_steps
             write_validation(save_directory, step, self._validation.at(step), self._validation.history)
-        if state_dict is None and not self._saving_for_hub and (self._train_steps or self._ema is not None):
+        if (not self._saving_for_hub and (self._train_steps or self._ema is not None)
+                and whole_state(self, state_dict)):
             self._save_training_state(Path(save_directory) / TRAINING_STATE_FILE)
 
-    def push_model_to_hub(self, *args, **kwargs):
-        self._saving_for_hub = True
+    @contextmanager
+    def _for_hub(self):
+        saving, self._saving_for_hub = self._saving_for_hub, True
         try:
-            return super().push_model_to_hub(*args, **kwargs)
+            yield
         finally:
-            self._saving_for_hub = False
+            self._saving_for_hub = saving
+
+    def push_to_hub(self, *args, **kwargs):
+        """LeRobot's, which after 0.6.1 is how ``lerobot-train --policy.push_to_hub`` uploads the policy."""
+        with self._for_hub():
+            return super().push_to_hub(*args, **kwargs)
+
+    def push_model_to_hub(self, *args, **kwargs):
+        """LeRobot 0.6.1's upload (deprecated after: it calls ``push_to_hub``)."""
+        with self._for_hub():
+            return super().push_model_to_hub(*args, **kwargs)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, training_state: bool | None = None, **kwargs) -> Self:
