@@ -36,6 +36,12 @@ from lerobot_fdp.deploy.robot_client import DEFAULT_SERVER_TIMEOUT_S, server_tim
 
 FPS = 10
 SERVED = ["act", "diffusion", "fdp"]
+# Where the test is not of the watchdog: a long bound, so that a slow server slows the episode instead of
+# ending it (on this 2-core machine at a load average of 8 one inference of the tiny FDP took 2.6 s, past
+# the default 2 s: the client rightly counted the server as lost).
+PATIENT = "--server_timeout_s=60"
+# Where the server is lost on purpose: over twice that inference, so the watchdog does not fire first.
+LOST_BOUND_S = 6.0
 
 
 # --- before any episode: the version gate and the checks (in-process) ---------------------------------------
@@ -131,11 +137,15 @@ def test_fdp_served_drives_the_sim_fr3_and_a_missing_checkpoint_is_refused(check
 
     # The trained FDP, through lerobot-fdp-robot-client and then LeRobot's own robot_client: the client's loop
     # on the sim FR3 for a bounded time (a few chunks), then Ctrl-C.
-    for name, module in [("ours", "lerobot_fdp.deploy.robot_client"), ("lerobot", "lerobot.async_inference.robot_client")]:
-        rc, log = drive_for_a_few_chunks(client_command(checkpoint, port, FPS, module=module), server_log, tmp_path, name)
+    for name, module, extra in [("ours", "lerobot_fdp.deploy.robot_client", [PATIENT]),
+                                ("lerobot", "lerobot.async_inference.robot_client", [])]:
+        rc, log = drive_for_a_few_chunks(client_command(checkpoint, port, FPS, *extra, module=module), server_log,
+                                         tmp_path, name)
         guard = GUARD.search(log)
         assert guard, log[-3000:]
-        # Counted on the robot: every command the client sent passed the FR3's 0.1 rad joint-delta guard.
+        # Counted on the robot: every command the client sent passed the FR3's 0.1 rad joint-delta guard. The
+        # counts agree although the SIGINT falls anywhere: a command under way is checked, sent and counted
+        # whole first (FR3.send_action and the client's control_loop_action defer it).
         accepted = int(guard.group(1))
         assert accepted == int(SENT.search(log).group(1)) >= 16, log[-3000:]
         assert guard.group(2) == "False" and "SAFETY STOP" not in log
@@ -153,9 +163,10 @@ def test_fdp_served_drives_the_sim_fr3_and_a_missing_checkpoint_is_refused(check
 def test_server_lost_mid_episode_holds_the_arm_fails_the_episode_and_ends_the_client(fault, checkpoint, server,
                                                                                      tmp_path):
     """killed: SIGKILL, the calls in flight fail at once; hung: SIGSTOP, the server stays connected and never
-    answers, so only the watchdog's bound (2 s at --fps=10) ends the episode."""
+    answers, so only the watchdog's bound (``LOST_BOUND_S``) ends the episode."""
     proc_server, port, server_log = server
-    proc, log_path = start_client(client_command(checkpoint, port, FPS), tmp_path, fault)
+    command = client_command(checkpoint, port, FPS, f"--server_timeout_s={LOST_BOUND_S:g}")
+    proc, log_path = start_client(command, tmp_path, fault)
     assert wait_for(lambda: server_log.read_text().count("Action chunk #") >= 3 or proc.poll() is not None, 120)
     signalled_at = time.time()
     os.kill(proc_server.pid, signal.SIGKILL if fault == "killed" else signal.SIGSTOP)
@@ -176,7 +187,8 @@ def test_server_lost_mid_episode_holds_the_arm_fails_the_episode_and_ends_the_cl
     if fault == "killed":  # seen at once
         assert "UNAVAILABLE" in log and lost_after < 1.0, lost_after
     else:  # seen at the watchdog's bound: the observation's deadline, or no chunk while nothing is queued
-        assert ("DEADLINE_EXCEEDED" in log or "no action chunk from the policy server" in log) and 1.5 < lost_after < 4.0
+        assert "DEADLINE_EXCEEDED" in log or "no action chunk from the policy server" in log
+        assert LOST_BOUND_S - 0.5 < lost_after < LOST_BOUND_S + 2.0, lost_after
     # Nothing was sent once the client could know. Killed: a command can only have been in flight (within one
     # control period) while the server died. Hung: until the bound the client cannot tell a hung server from
     # a slow one, so it may still execute the rest of the chunk it holds (8 actions), never more.

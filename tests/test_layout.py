@@ -88,7 +88,9 @@ def test_the_base_checkpoint_module_does_not_import_the_config():
 
 
 # The one library module that starts processes: the priority search drives lerobot-train and lerobot-eval.
-PROCESS_RUNNERS = {"subprocess": ["search/runs.py"], "signal": ["search/runs.py"]}
+# robots/safety.py handles no process: its sigint_deferred holds a Ctrl-C back until the command under way
+# is checked, sent and counted (the robot's and the guard's counts then agree), then delivers it.
+PROCESS_RUNNERS = {"subprocess": ["search/runs.py"], "signal": ["robots/safety.py", "search/runs.py"]}
 
 
 @pytest.mark.parametrize("module", ["subprocess", "fcntl", "signal", "multiprocessing"])

@@ -12,15 +12,19 @@ lost when
 - a call to it fails (any ``grpc.RpcError``; the channel has no gRPC retries, so a dead server is seen at
   once, not after seconds of retried calls while queued actions keep going out; sending an observation has
   ``--server_timeout_s`` as its deadline, so a hung server fails it), or
-- no action chunk has arrived and no action was left to execute for ``--server_timeout_s``
-  (a server that stopped answering, or answers too slowly; ``FIRST_CHUNK_TIMEOUT_S`` before the first chunk).
+- no action chunk has queued an action and no action was left to execute for ``--server_timeout_s``
+  (a server that stopped answering, answers too slowly, or answers only with actions for timesteps already
+  executed, which LeRobot's client drops; ``FIRST_CHUNK_TIMEOUT_S`` before the first chunk), or
+- a chunk it sends is malformed: each received chunk is checked before any of it is queued, every action
+  one value per action key of the robot (``robot.action_features``) and every value finite.
 
 Then, under the lock every command is sent under: the queued actions are dropped and nothing more is sent
 (the arm holds its last commanded position: nothing stale or extrapolated reaches it), the episode is marked
 failed (``robot.guard.fail``: the FR3's joint-delta guard then refuses every later command), the client
 stops and the process exits 1, at most ``--server_timeout_s`` plus a control period and the robot's
 disconnect after the server stopped answering (a control period or two after a failed call). A server that
-cannot be reached, or refuses the policy, at start-up exits 2 with its message; Ctrl-C exits 0. The last
+cannot be reached, or refuses the policy, at start-up exits 2 with its message; Ctrl-C exits 0 (arriving
+while a command is sent, it lets that command finish and be counted first). The last
 line logged is a summary: actions executed, their rate from the first command on against ``--fps``, the
 delay to the first command (the server's first inference) and the time of the last command.
 """
@@ -47,6 +51,42 @@ EXIT_EPISODE_FAILED, EXIT_NOT_STARTED = 1, 2
 logger = logging.getLogger(PROGRAM)
 
 
+def chunk_problem(actions, action_keys, robot_type: str, source: str = "the policy server") -> str | None:
+    """What is wrong with a received chunk (a list of LeRobot ``TimedAction``), or None if every action has one
+    finite value per key of ``action_keys`` (the robot's ``action_features``, which LeRobot maps them onto)."""
+    import torch
+
+    chunk = f"action chunk from {source}"
+    keys = list(action_keys)
+    takes = (f"the robot '{robot_type}' takes {len(keys)} "
+             f"({', '.join(keys) if len(keys) <= 10 else ', '.join(keys[:4]) + ', ..., ' + keys[-1]})")
+    values = []
+    for i, timed in enumerate(actions):
+        try:
+            value = torch.as_tensor(timed.get_action())
+        except Exception as e:  # noqa: BLE001  not a tensor, nor anything that makes one
+            return f"{chunk}: action {i} is not numeric ({type(e).__name__}: {e})"
+        values.append(value)
+    shapes = [tuple(v.shape) for v in values]
+    wrong = [i for i, shape in enumerate(shapes) if shape != (len(keys),)]
+    if wrong:
+        if len(wrong) == len(shapes) and len(set(shapes)) == 1 and len(shapes[0]) == 1:
+            return f"{chunk} has {shapes[0][0]} values per action, {takes}"
+        i = wrong[0]
+        what = f"{shapes[i][0]} values" if len(shapes[i]) == 1 else f"shape {shapes[i]}"
+        return (f"{chunk} has {what} at action {i} (timestep "
+                f"{actions[i].get_timestep()}; {len(wrong)} of {len(shapes)} actions wrong), {takes}")
+    for i, value in enumerate(values):
+        if value.is_floating_point() or value.is_complex():
+            bad = (~torch.isfinite(value)).nonzero().flatten().tolist()
+            if bad:
+                n_bad = sum(int((~torch.isfinite(v)).sum()) for v in values)
+                return (f"{chunk} has non-finite values at action {i}, dim {', '.join(map(str, bad))} "
+                        f"({', '.join(f'{keys[j]}={value[j].item()}' for j in bad)}; timestep "
+                        f"{actions[i].get_timestep()}; {n_bad} of {len(values) * len(keys)} values in the chunk)")
+    return None
+
+
 def server_timeout(server_timeout_s: float | None, fps: float) -> float:
     """The watchdog's bound [s]; ValueError naming --server_timeout_s if it is under 3 control periods."""
     shortest = MIN_CONTROL_PERIODS / fps
@@ -66,6 +106,8 @@ def make_client_classes():
     from lerobot.async_inference.robot_client import RobotClient
     from lerobot.transport import services_pb2_grpc
     from lerobot.transport.utils import grpc_channel_options
+
+    from lerobot_fdp.robots.safety import sigint_deferred
 
     @dataclass
     class WatchedRobotClientConfig(RobotClientConfig):
@@ -89,8 +131,6 @@ def make_client_classes():
             except grpc.RpcError as e:
                 self._client._rpc_failed(name, e)
                 raise
-            if name == "GetActions" and len(answer.data):
-                self._client._chunk_arrived()
             return answer
 
         def __getattr__(self, name):
@@ -112,7 +152,9 @@ def make_client_classes():
             self.fault: str | None = None
             self.fault_at: float | None = None  # time.time() of the fault
             self.n_executed = 0
-            self.n_chunks = 0
+            self.n_chunks = 0  # chunks that queued at least one action
+            self.n_stale_chunks = 0  # chunks received whose every action was for a timestep already executed
+            self._stale_in_a_row = 0  # such chunks since the last that queued an action
             self.first_command_at: float | None = None
             self.last_command_at: float | None = None
             self._last_activity = time.monotonic()
@@ -129,9 +171,30 @@ def make_client_classes():
             elif self.running:  # not the CANCELLED calls of our own shutdown
                 self.lose_server(reason)
 
-        def _chunk_arrived(self):
-            self._last_activity = time.monotonic()
-            self.n_chunks += 1
+        def _aggregate_action_queues(self, incoming_actions, aggregate_fn=None):
+            """Where a received chunk enters the queue: check it first (a malformed one is a server fault,
+            nothing of it queued); only a chunk that queues an action shows the server alive."""
+            problem = chunk_problem(incoming_actions, self.robot.action_features, self.config.robot.type,
+                                    f"the policy server at {self.server_address}")
+            if problem is not None:
+                self.lose_server(problem)  # nothing of it queued; the queue dropped; the robot holds
+                return
+            if self.fault is not None:
+                return
+            super()._aggregate_action_queues(incoming_actions, aggregate_fn)
+            with self.action_queue_lock:
+                # LeRobot's aggregation puts the chunk's actions for future timesteps into a new queue and drops
+                # the others; Queue.put counts each (get_nowait, the control loop's pop, does not uncount it).
+                queued = self.action_queue.unfinished_tasks
+            if queued:
+                self._last_activity = time.monotonic()
+                self.n_chunks += 1
+                self._stale_in_a_row = 0
+            else:
+                self.n_stale_chunks += 1
+                self._stale_in_a_row += 1
+                logger.debug("action chunk of %d actions queued none: every timestep was already executed",
+                             len(incoming_actions))
 
         def lose_server(self, reason: str) -> None:
             """Hold the robot (nothing more is sent), fail the episode, stop the client."""
@@ -154,7 +217,8 @@ def make_client_classes():
             return self.fault is None and super().actions_available()
 
         def control_loop_action(self, verbose: bool = False):
-            with self._command_lock:
+            # Sent and counted whole (Ctrl-C delivered after): n_executed is the robot's count of commands.
+            with sigint_deferred(), self._command_lock:
                 if self.fault is not None or not self.actions_available():
                     return None
                 performed = super().control_loop_action(verbose)
@@ -175,9 +239,12 @@ def make_client_classes():
                     idle = self.action_queue.empty()
                 silent = time.monotonic() - self._last_activity
                 if idle and silent > bound:
+                    stale = (f"; {self._stale_in_a_row} chunks received since the last that queued an action held "
+                             f"only actions for timesteps already executed" if self._stale_in_a_row else "")
                     self.lose_server(f"no action chunk from the policy server at {self.server_address} for "
                                      f"{silent:.2f} s and no action left (bound: {bound:g} s"
-                                     f"{'' if self.n_chunks else ' before the first chunk'}; --server_timeout_s)")
+                                     f"{'' if self.n_chunks else ' before the first chunk'}; --server_timeout_s)"
+                                     f"{stale}")
 
     return WatchedRobotClientConfig, WatchedRobotClient
 

@@ -5,12 +5,14 @@ and inside the FR3 joint limits. On the first violation nothing is sent, the rob
 is marked failed (reason and per-joint delta logged) and every later command is refused until ``reset()``.
 
 ``JointDeltaGuard`` is the check itself; ``SafetyGuardedRobot`` wraps the ``send_action`` of any LeRobot
-``Robot`` with it.
+``Robot`` with it. ``sigint_deferred`` makes a command (check, send, count) whole against Ctrl-C.
 """
 
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -23,6 +25,46 @@ logger = logging.getLogger("lerobot_fdp.safety")
 FR3_JOINT_LOWER = np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159])
 FR3_JOINT_UPPER = np.array([2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159])
 DEFAULT_THRESHOLD_RAD = 0.1
+
+
+class sigint_deferred:  # a context manager, used as a statement
+    """``with sigint_deferred():`` a SIGINT (Ctrl-C) arriving inside the block is delivered when it ends; a
+    second one inside the block is delivered at once (the operator insists: a hung command can still be
+    interrupted, at the price of the counts below).
+
+    A command is then checked, sent and counted whole or not at all: a KeyboardInterrupt cannot fall between
+    the guard accepting a target and the robot sending it (or between sending and counting), so the guard's
+    "commands accepted" and the robot's "commands sent" agree by construction. Only in the main thread
+    (where Python runs signal handlers) and only under a handler set from Python; elsewhere a no-op. Nests.
+    """
+
+    def __enter__(self):
+        self._previous = None
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        previous = signal.getsignal(signal.SIGINT)
+        if previous is None:  # a handler not installed from Python: leave it alone
+            return self
+        self._pending = 0
+
+        def defer(signum, frame):
+            self._pending += 1
+            if self._pending > 1:  # a second Ctrl-C: hand both to the handler now
+                signal.signal(signal.SIGINT, previous)
+                self._previous, pending, self._pending = None, self._pending, 0
+                for _ in range(pending):
+                    signal.raise_signal(signal.SIGINT)
+
+        signal.signal(signal.SIGINT, defer)
+        self._previous = previous
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            for _ in range(self._pending):  # to the handler they were meant for, now (each: a second Ctrl-C
+                signal.raise_signal(signal.SIGINT)  # may mean "force"); the first KeyboardInterrupt ends it
+        return False
 
 
 class SafetyStopError(RuntimeError):

@@ -14,7 +14,7 @@ import numpy as np
 from lerobot.robots.robot import Robot
 
 from lerobot_fdp.robots.fr3.config_fr3 import FR3Config
-from lerobot_fdp.robots.safety import JointDeltaGuard, RobotFaultError
+from lerobot_fdp.robots.safety import JointDeltaGuard, RobotFaultError, sigint_deferred
 
 logger = logging.getLogger(__name__)
 
@@ -152,20 +152,21 @@ class FR3(Robot):
         if not self.is_connected:
             raise ConnectionError(f"{self} is not connected")
         target = np.array([float(action.get(k, np.nan)) for k in JOINT_KEYS])
-        try:
-            current = self.backend.read_joints()
-        except RobotFaultError as e:
-            self._robot_fault(e)
-            raise
-        target = self.guard.check(target, current)
         gripper = action.get(GRIPPER_KEY)
         gripper = None if gripper is None or not np.isfinite(float(gripper)) else float(gripper)
-        try:
-            self.backend.command(target, gripper)
-        except RobotFaultError as e:
-            self._robot_fault(e)
-            raise
-        self.n_sent += 1
+        with sigint_deferred():  # checked, sent and counted whole: the guard's count is the commands sent
+            try:
+                current = self.backend.read_joints()
+            except RobotFaultError as e:
+                self._robot_fault(e)
+                raise
+            target = self.guard.check(target, current)
+            try:
+                self.backend.command(target, gripper)
+            except RobotFaultError as e:
+                self._robot_fault(e)
+                raise
+            self.n_sent += 1
         sent = {k: float(v) for k, v in zip(JOINT_KEYS, target, strict=True)}
         if gripper is not None:
             sent[GRIPPER_KEY] = gripper
