@@ -18,6 +18,7 @@ from conftest import random_batch, tiny_config
 from huggingface_hub import HfApi, RepoUrl
 from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors.torch import load_file
+from test_checkpoint import trained
 
 from lerobot_fdp.policy.modeling_fdp import TRAINING_STATE_FILE, FDPPolicy
 from lerobot_fdp.policy.validation import VALIDATION_FILE
@@ -29,15 +30,7 @@ SAVE_TAKES_STATE_DICT = "state_dict" in inspect.signature(LEROBOT_SAVE).paramete
 def trained_and_validated(steps: int = 2) -> FDPPolicy:
     """A few steps with EMA and one held-out round, as lerobot-train runs them."""
     torch.manual_seed(0)
-    policy = FDPPolicy(tiny_config(priority="prop>vision,env-state", ema_decay=0.5))
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
-    policy.train()
-    for step in range(steps):
-        loss, _ = policy.forward(random_batch(seed=step))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        policy.update()
+    policy = trained(FDPPolicy(tiny_config(priority="prop>vision,env-state", ema_decay=0.5)), steps=steps)
     policy.eval()
     policy.forward(random_batch(seed=7))  # a held-out round, closed (with its step) by train()
     policy.train()
