@@ -7,13 +7,17 @@ space, over the ``n_action_steps`` actions a chunk executes:
 - ``residual``: |chunk - chunk with --policy.residual_scale=0| (FDP only: what the residual adds to the
   base), and the residual's share of the noise prediction, ``||eps_phi|| / ||eps_theta||`` averaged over
   the steps (``policy.influence.chunk_influence``, the diagnostic of ``lerobot-fdp-inspect``);
-- ``int8``: |chunk under --policy.inference_quantization=int8 - chunk in float32|;
+- ``int8``: |chunk under --policy.inference_quantization=int8 - chunk in float32|, with its default
+  ``--policy.int8_scope=base`` (the residual float32) and, for FDP, ``int8_all`` with
+  ``--policy.int8_scope=all`` (the residual in int8 too);
 - ``clip rule``: |DPM-Solver++ 4 chunk - the one of its clipping rule before 2026-12-25| (the noise
   re-derived from the clipped ``x0``, where DDIM keeps the raw noise; ``samplers.py``), with the share of
   DDIM 8's clean-chunk estimates ``x0`` that leave [-1, 1] on its path.
 
 Prints a markdown table: per frame the largest |difference| over the chunk, then its median and max over
-the frames.
+the frames. ``--residual-parts``: also, for FDP, int8 with the residual in int8 but for one part of it
+kept float32 (its action embedding, attention, MLPs, AdaLN modulations, first or last block), to see
+whether a part alone keeps int8's change small.
 
     .venv/bin/python -m benchmarks.inference_fidelity --checkpoint <fdp .../pretrained_model> \\
         --checkpoint <dp-dit .../pretrained_model> --dataset <its dataset root> --frames 21
@@ -33,6 +37,17 @@ from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_fdp.policy.influence import chunk_influence
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
+from lerobot_fdp.policy.quantization import Int8Inference
+
+# --residual-parts: {part: prefixes of the residual's Linear names kept float32}, given its layer count
+RESIDUAL_PARTS = {
+    "action embedding": lambda layers: ("residual.action_embed",),
+    "attention": lambda layers: tuple(f"residual.blocks.{i}.attn." for i in range(layers)),
+    "MLPs": lambda layers: tuple(f"residual.blocks.{i}.mlp." for i in range(layers)),
+    "AdaLN modulations": lambda layers: tuple(f"residual.blocks.{i}.modulation." for i in range(layers)),
+    "first block": lambda layers: ("residual.blocks.0.",),
+    "last block": lambda layers: (f"residual.blocks.{layers - 1}.",),
+}
 
 
 def load(checkpoint: Path, **overrides) -> FDPPolicy:
@@ -105,21 +120,33 @@ def summary(differences: list[torch.Tensor]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def measure(checkpoint: Path, dataset_root: Path, count: int) -> dict:
+def measure(checkpoint: Path, dataset_root: Path, count: int, residual_parts: bool = False) -> dict:
     policy = load(checkpoint)
-    int8 = load(checkpoint, inference_quantization="int8")
+    int8 = load(checkpoint, inference_quantization="int8", int8_scope="base")
+    int8_all = load(checkpoint, inference_quantization="int8", int8_scope="all")
     dpm_solver = load(checkpoint, sampler="dpm_solver", num_inference_steps=4)
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     observations = frames(dataset_root, count, preprocessor, policy.input_keys)
     horizon, action_dim = policy.config.horizon, policy.config.action_feature.shape[0]
-    results = {name: [] for name in ("residual", "int8", "clip_rule")}
+    results = {name: [] for name in ("residual", "int8", "int8_all", "clip_rule")}
+    parts = {}
+    if residual_parts and policy.config.phase == "residual" and policy.config.composition == "blockwise":
+        for part, prefixes in RESIDUAL_PARTS.items():
+            parts[part] = load(checkpoint)
+            parts[part]._int8 = Int8Inference(parts[part], scope="all", keep_float=prefixes(policy.config.n_layers))
+            results[f"int8_all, {part} float32"] = []
     shares, outside = [], []
     for i, observation in enumerate(observations):
         noise = torch.randn(1, horizon, action_dim, generator=torch.Generator().manual_seed(i))
-        for p in (policy, int8, dpm_solver):
+        for p in (policy, int8, int8_all, dpm_solver):
             p.reset()
         chunk = policy.predict_action_chunk(observation, noise=noise.clone())
         results["int8"].append(int8.predict_action_chunk(observation, noise=noise.clone()) - chunk)
+        if policy.config.phase != "base":
+            results["int8_all"].append(int8_all.predict_action_chunk(observation, noise=noise.clone()) - chunk)
+        for part, partial in parts.items():
+            partial.reset()
+            results[f"int8_all, {part} float32"].append(partial.predict_action_chunk(observation, noise=noise.clone()) - chunk)
         multistep = dpm_solver.predict_action_chunk(observation, noise=noise.clone())
         with multistep_clipping_before(dpm_solver):
             results["clip_rule"].append(dpm_solver.predict_action_chunk(observation, noise=noise.clone()) - multistep)
@@ -142,19 +169,24 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, required=True, help="the checkpoints' training dataset root")
     parser.add_argument("--frames", type=int, default=21)
     parser.add_argument("--out", type=Path, help="also write the rows as JSON here")
+    parser.add_argument("--residual-parts", action="store_true", help="int8 with one part of the residual float32")
     args = parser.parse_args()
     torch.set_num_threads(max(torch.get_num_threads(), 1))
-    rows = [measure(checkpoint, args.dataset, args.frames) for checkpoint in args.checkpoint]
+    rows = [measure(checkpoint, args.dataset, args.frames, args.residual_parts) for checkpoint in args.checkpoint]
 
     def cell(row, name):
         return f"{row[name]['median']:.4f} / {row[name]['max']:.4f}" if name in row else "-"
 
-    print("| checkpoint | residual adds (median / max) | residual share of eps | int8 changes | DPM-Solver++ 4: "
-          "clipping rule changes | DDIM 8's x0 outside [-1, 1] |\n|---|---:|---:|---:|---:|---:|")
+    print("| checkpoint | residual adds (median / max) | residual share of eps | int8 changes (residual float32) "
+          "| int8 changes (int8_scope=all) | DPM-Solver++ 4: clipping rule changes | DDIM 8's x0 outside [-1, 1] |\n"
+          "|---|---:|---:|---:|---:|---:|---:|")
     for row in rows:
         share = f"{row['residual_share']:.3f}" if "residual_share" in row else "-"
         print(f"| {row['checkpoint']} | {cell(row, 'residual')} | {share} | {cell(row, 'int8')} | "
-              f"{cell(row, 'clip_rule')} | {100 * row['x0_outside']:.2f}% |")
+              f"{cell(row, 'int8_all')} | {cell(row, 'clip_rule')} | {100 * row['x0_outside']:.2f}% |")
+    for row in rows:
+        for name in (n for n in row if n.startswith("int8_all, ")):
+            print(f"| {row['checkpoint']} | {name.removeprefix('int8_all, ')}: int8 changes | {cell(row, name)} |")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(rows, indent=1) + "\n")

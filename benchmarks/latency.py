@@ -3,7 +3,9 @@
 For DP-DiT (FDP's base on every modality), FDP block-wise (conv zero layers) and LeRobot's own
 ``diffusion`` policy (UNet), at each sampler setting (``--samplers``, default DDIM 8, DPM-Solver++ 4,
 DPM-Solver++ 2, UniPC 4) and precision (float32; int8: ``--policy.inference_quantization=int8``'s
-``Int8Inference`` for FDP, torch.ao's dynamic int8 of the UNet's Linear layers for LeRobot's policy),
+``Int8Inference`` for FDP, its default ``--policy.int8_scope=base`` keeping the residual float32, and
+``int8-all`` with the residual in int8 too (FDP only); torch.ao's dynamic int8 of the UNet's Linear
+layers for LeRobot's policy),
 in the two settings of ``benchmarks/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
 and two 96x96 cameras). Every (model, sampler, precision) cell is timed once per round, rounds
 interleaved, so machine noise hits all cells alike; p50 and p90 over ``--repeats`` rounds.
@@ -47,7 +49,9 @@ MODELS = ("DP-DiT", "FDP blockwise (conv)", "LeRobot diffusion (UNet)")
 REFERENCE = "DP-DiT"
 SAMPLER_SETTINGS = {"ddim8": ("ddim", 8), "dpm4": ("dpm_solver", 4), "dpm2": ("dpm_solver", 2), "unipc4": ("unipc", 4)}
 LABELS = {"ddim8": "DDIM 8", "dpm4": "DPM-Solver++ 4", "dpm2": "DPM-Solver++ 2", "unipc4": "UniPC 4"}
-PRECISIONS = ("fp32", "int8")
+# int8: --policy.inference_quantization=int8 as loaded (its default --policy.int8_scope=base: the residual
+# float32); int8-all: every denoising network in int8 (FDP only; for the others it is int8).
+PRECISIONS = ("fp32", "int8", "int8-all")
 
 
 def placeholder_stats(setting: str) -> dict[str, dict[str, torch.Tensor]]:
@@ -69,7 +73,7 @@ class Cell:
         self.is_fdp = isinstance(model, FDPPolicy)
         if self.is_fdp:
             scheduler = model.noise_scheduler
-            self.int8 = Int8Inference(model)  # what from_pretrained builds for inference_quantization=int8
+            self.int8 = {"int8": Int8Inference(model, scope="base"), "int8-all": Int8Inference(model, scope="all")}
         else:
             scheduler = model.diffusion.noise_scheduler
             self.float_unet = model.diffusion.unet
@@ -85,11 +89,15 @@ class Cell:
         if self.is_fdp:
             self.model.sampler = self.samplers[sampler]
             self.model.config.num_inference_steps = steps
-            self.model._int8 = self.int8 if precision == "int8" else None
+            self.model._int8 = self.int8.get(precision)
         else:
             self.model.diffusion.noise_scheduler = self.samplers[sampler]
             self.model.diffusion.num_inference_steps = steps
-            self.model.diffusion.unet = self.int8_unet if precision == "int8" else self.float_unet
+            self.model.diffusion.unet = self.float_unet if precision == "fp32" else self.int8_unet
+
+    def runs(self, precision: str) -> bool:
+        """int8-all differs from int8 only where there is a residual (FDP's composition)."""
+        return precision != "int8-all" or (self.is_fdp and self.model.config.phase == "residual")
 
     @torch.no_grad()
     def chunk(self, observation: dict[str, torch.Tensor], noise: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
@@ -135,19 +143,21 @@ def measure(setting: str, args, workdir: Path) -> str:
     cells = build(setting, args, workdir)
     observation = random_batch(setting, 1, "cpu", with_action=False)
     noise = torch.randn(1, 16, ACTION, generator=torch.Generator().manual_seed(0))
-    keys = [(cell, sampler, precision) for cell in cells for sampler in args.samplers for precision in args.precisions]
+    keys = [(cell, sampler, precision) for cell in cells for sampler in args.samplers for precision in args.precisions
+            if cell.runs(precision)]
     deviation, int8_deviation = {}, {}
     for cell in cells:  # warm-up, and each cell's chunk from the same noise against float32 DDIM 8
         cell.select("ddim8", "fp32")
         *_, reference = cell.chunk(observation, noise.clone())
         for sampler in args.samplers:
             chunks = {}
-            for precision in args.precisions:
+            for precision in filter(cell.runs, args.precisions):
                 cell.select(sampler, precision)
                 *_, chunks[precision] = cell.chunk(observation, noise.clone())
                 deviation[cell.name, sampler, precision] = float((chunks[precision] - reference).abs().max())
-            if {"fp32", "int8"} <= chunks.keys():
-                int8_deviation[cell.name, sampler] = float((chunks["int8"] - chunks["fp32"]).abs().max())
+            for precision in chunks.keys() - {"fp32"}:
+                if "fp32" in chunks:
+                    int8_deviation[cell.name, sampler, precision] = float((chunks[precision] - chunks["fp32"]).abs().max())
     times = {(cell.name, sampler, precision): [] for cell, sampler, precision in keys}
     cpu_times = {key: [] for key in times}
     for _ in range(args.repeats):
@@ -167,14 +177,16 @@ def measure(setting: str, args, workdir: Path) -> str:
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     names = [cell.name for cell in cells]
-    for name in names:
+    for cell in cells:
+        name = cell.name
         for sampler in args.samplers:
-            for precision in args.precisions:
+            for precision in filter(cell.runs, args.precisions):
                 key = (name, sampler, precision)
-                ratio = f"{p50[key] / p50[REFERENCE, sampler, precision]:.2f}x" if REFERENCE in names else "-"
+                reference = p50.get((REFERENCE, sampler, "int8" if precision == "int8-all" else precision))
+                ratio = f"{p50[key] / reference:.2f}x" if reference else "-"
                 own = p50.get((name, "ddim8", "fp32"))
                 speedup = f"{p50[key] / own:.2f}x" if own else "-"
-                quantised = int8_deviation.get((name, sampler)) if precision == "int8" else None
+                quantised = int8_deviation.get(key)
                 lines.append(f"| {name} | {LABELS[sampler]} | {precision} | {p50[key]:.0f} | {p90[key]:.0f} | {cpu[key]:.0f} | {ratio} | "
                              f"{speedup} | {deviation[key]:.3f} | {'-' if quantised is None else f'{quantised:.3f}'} |")
     return "\n".join(lines)

@@ -77,13 +77,45 @@ def test_an_inference_load_samples_with_int8_linears_close_to_float32(checkpoint
     assert policy._int8 is not None and reference._int8 is None
     int8_types = {type(m).__name__ for m in policy._int8.modules.values()}
     assert int8_types == {"Linear"} and all(type(m) is not nn.Linear for m in policy._int8.modules.values())
-    assert set(policy._int8.modules) == set(quantization.denoising_linears(policy))
+    assert set(policy._int8.modules) == set(quantization.denoising_linears(policy, "base"))
     assert not any("encoder" in name or "tokenizer" in name for name in policy._int8.modules)
     got, expected = chunk(policy), chunk(reference)
     difference = (got - expected).abs().max()
     print(f"{method}: max |int8 - float32| = {float(difference):.4f}")
     assert 0 < difference < INT8_CHUNK_MAX_ATOL  # int8 really ran, and stays close
     assert all(type(module) is nn.Linear for module in quantization.denoising_linears(policy).values())  # restored
+
+
+def fired_linears(policy: FDPPolicy) -> set[str]:
+    """Which float32 Linears of the denoising networks run while ``policy`` samples a chunk."""
+    fired, hooks = set(), []
+    for name, linear in quantization.denoising_linears(policy, "all").items():
+        hooks.append(linear.register_forward_hook(lambda *_, name=name: fired.add(name)))
+    try:
+        chunk(policy)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return fired
+
+
+@pytest.mark.parametrize("method", ["blockwise", "output", "poco", "chained"])
+def test_int8_keeps_the_residuals_in_float32_unless_its_scope_is_all(checkpoints, method):
+    """The default ``--policy.int8_scope=base`` rounds the base alone: every residual Linear (the frozen
+    levels of a chain too) runs in float32 while the base's run in int8; ``all`` rounds them all."""
+    from lerobot.configs import PreTrainedConfig
+
+    policy = FDPPolicy.from_pretrained(checkpoints[method])
+    assert policy.config.int8_scope == "base"
+    linears = quantization.denoising_linears(policy, "all")
+    residual = {name for name in linears if name.split(".")[0] in ("residual", "frozen_residuals")}
+    assert residual and (method != "chained" or any(n.startswith("frozen_residuals.") for n in residual))
+    assert set(policy._int8.modules) == linears.keys() - residual
+    assert fired_linears(policy) == residual  # the residual ran in float32, no base Linear did
+    config = PreTrainedConfig.from_pretrained(checkpoints[method], cli_overrides=["--int8_scope=all"])
+    everything = FDPPolicy.from_pretrained(checkpoints[method], config=config)
+    assert set(everything._int8.modules) == linears.keys() and fired_linears(everything) == set()
+    assert not torch.equal(chunk(everything), chunk(policy))
 
 
 def test_int8_changes_no_parameter_and_saving_after_inference_writes_the_float32_weights(checkpoints, tmp_path):
@@ -145,6 +177,7 @@ def test_the_modules_are_restored_when_sampling_fails(checkpoints):
     ("overrides", "message"),
     [
         ({"inference_quantization": "int4"}, r"--policy.inference_quantization='int4' is not one of none, int8"),
+        ({"inference_quantization": "int8", "int8_scope": "residual"}, r"--policy.int8_scope='residual' is not one of base, all"),
         ({"inference_quantization": "int8", "dtype": "bfloat16"}, r"int8 runs with --policy.dtype=float32"),
         ({"inference_quantization": "int8", "compile_model": True}, r"set --policy.compile_model=false"),
     ],

@@ -18,7 +18,7 @@ from lerobot_fdp.datasets import install_lerobot_fixes
 from lerobot_fdp.policy import base_checkpoint, quantization
 from lerobot_fdp.policy.input_health import CONSTANT_CHECKS
 from lerobot_fdp.policy.priority import ModalityPriority, parse_priority, split_priority
-from lerobot_fdp.policy.quantization import QUANTIZATIONS
+from lerobot_fdp.policy.quantization import INT8_SCOPES, QUANTIZATIONS
 from lerobot_fdp.policy.samplers import SAMPLERS
 
 logger = logging.getLogger(__name__)
@@ -165,6 +165,9 @@ class FDPConfig(PreTrainedConfig):
             channel) while sampling; the float32 weights stay the parameters, so training, the
             optimizer and saved checkpoints never see int8 (``quantization``). CPU only, float32
             ``dtype``, no ``compile_model``.
+        int8_scope: Which denoising networks ``int8`` rounds: ``base`` [default], the base network
+            only, the residuals kept float32 (int8 can otherwise erase what a small residual adds;
+            ``docs/inference.md``), or ``all``, every network the denoising loop runs.
         beta_schedule: *Base-defined* [squaredcos_cap_v2]. diffusers' beta schedule name.
         beta_start: *Base-defined* [0.0001]. First beta of a linear schedule.
         beta_end: *Base-defined* [0.02]. Last beta of a linear schedule.
@@ -262,6 +265,7 @@ class FDPConfig(PreTrainedConfig):
     num_inference_steps: int = 8
     sampler: str = "ddim"
     inference_quantization: str = "none"
+    int8_scope: str = "base"
     beta_schedule: str | None = None
     beta_start: float | None = None
     beta_end: float | None = None
@@ -393,6 +397,7 @@ class FDPConfig(PreTrainedConfig):
         with the architecture) and ``inference_quantization`` against the device and precision."""
         _check_choice("sampler", self.sampler, SAMPLERS)
         _check_choice("inference_quantization", self.inference_quantization, QUANTIZATIONS)
+        _check_choice("int8_scope", self.int8_scope, INT8_SCOPES)
         if isinstance(self.num_inference_steps, bool) or not isinstance(self.num_inference_steps, numbers.Integral) or (
             self.num_inference_steps < 1
         ):

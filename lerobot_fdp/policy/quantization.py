@@ -16,7 +16,9 @@ raises at its next chunk instead of quantising weights that int8 does not run on
 Linear the denoising loop runs (the DiTs' blocks, final layers, action embeddings and AdaLN
 modulations; the block-wise residual's blocks, action embedding and zero layers); not the
 observation encoders, the block-wise tokenizer or the conditioning embedding, which run once per
-chunk and gain nothing from it, nor the small timestep MLPs (``FLOAT32_MODULES``).
+chunk and gain nothing from it, nor the small timestep MLPs (``FLOAT32_MODULES``). By default
+(``--policy.int8_scope=base``) the residual levels' Linears stay float32 too, so that int8 cannot round
+away what the residual adds; ``all`` quantises them (``docs/inference.md``).
 """
 
 from __future__ import annotations
@@ -32,6 +34,10 @@ from torch import nn
 logger = logging.getLogger(__name__)
 
 QUANTIZATIONS = ("none", "int8")
+# Which denoising networks int8 rounds (``--policy.int8_scope``): the base alone, the residuals kept
+# float32 [default], or every network the denoising loop runs.
+INT8_SCOPES = ("base", "all")
+RESIDUAL_MODULES = ("residual", "frozen_residuals")
 # Submodules whose Linears stay float32: those run once per chunk, not once per denoising step (the
 # observation encoders, the block-wise tokenizer, the conditioning embedding), and the timestep MLPs
 # (two D x D layers, which read their weight's dtype; the base's run once per chunk too).
@@ -88,12 +94,17 @@ def _int8_linear(linear: nn.Linear) -> nn.Module:
         return DynamicInt8Linear.from_float(float_linear)
 
 
-def denoising_linears(policy: nn.Module) -> dict[str, nn.Linear]:
-    """{qualified name: Linear} of every Linear the denoising loop runs (see the module docstring)."""
+def denoising_linears(policy: nn.Module, scope: str = "all") -> dict[str, nn.Linear]:
+    """{qualified name: Linear} of every Linear the denoising loop runs (see the module docstring);
+    with ``scope="base"`` those of the base network only, not of the residuals."""
+    if scope not in INT8_SCOPES:
+        raise ValueError(f"--policy.int8_scope={scope!r} must be one of {', '.join(INT8_SCOPES)}.")
     return {
         name: module
         for name, module in policy.named_modules()
-        if type(module) is nn.Linear and not set(name.split(".")) & set(FLOAT32_MODULES)
+        if type(module) is nn.Linear
+        and not set(name.split(".")) & set(FLOAT32_MODULES)
+        and not (scope == "base" and name.split(".")[0] in RESIDUAL_MODULES)
     }
 
 
@@ -102,16 +113,22 @@ class Int8Inference:
     loaded for inference (``FDPPolicy.from_pretrained``); raises before any episode where this CPU
     cannot run int8."""
 
-    def __init__(self, policy: nn.Module):
+    def __init__(self, policy: nn.Module, scope: str | None = None, keep_float: tuple[str, ...] = ()):
+        """``scope``: ``--policy.int8_scope`` (None: the policy's config). ``keep_float``: prefixes of
+        qualified Linear names also kept float32 (a measurement's knob: ``benchmarks.inference_fidelity``)."""
         device = next(policy.parameters()).device
         check_int8_settings(str(device), policy.config.dtype, policy.config.compile_model)
         check_int8_kernels()
+        self.scope = policy.config.int8_scope if scope is None else scope
+        self.keep_float = tuple(keep_float)
         self._fingerprint = None
         self._int8: dict[str, nn.Module] = {}
         self._refresh(policy)
         logger.info(
-            "FDP: int8 inference (--policy.inference_quantization=int8): %d Linear layers of the denoising "
-            "networks run with int8 weights (torch.ao dynamic quantisation, per output channel).",
+            "FDP: int8 inference (--policy.inference_quantization=int8, --policy.int8_scope=%s): %d Linear "
+            "layers of the denoising networks run with int8 weights (torch.ao dynamic quantisation, per "
+            "output channel).",
+            self.scope,
             len(self._int8),
         )
 
@@ -137,7 +154,11 @@ class Int8Inference:
                 )
 
     def _refresh(self, policy: nn.Module) -> None:
-        linears = denoising_linears(policy)
+        linears = {
+            name: linear
+            for name, linear in denoising_linears(policy, self.scope).items()
+            if not name.startswith(self.keep_float)
+        }
         self._check_on_cpu(linears)  # every chunk: a move to another device rebuilds nothing unchecked
         state = self._state(policy, linears)
         if state != self._fingerprint:
