@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from benchmarks.async_rate import (
+from benchmarks.harness.fr3_async import (
     GUARD,
     SENT,
     client_command,
@@ -194,5 +194,8 @@ def test_server_lost_mid_episode_holds_the_arm_fails_the_episode_and_ends_the_cl
     # a slow one, so it may still execute the rest of the chunk it holds (8 actions), never more.
     assert result["last_command_at"] <= result["fault_at"]
     assert result["last_command_at"] < gone_at + (1 if fault == "killed" else 8) / FPS
-    # Bounded end: the process exits right after the robot is disconnected (Python's slow teardown skipped).
-    assert ended_after < lost_after + 4.0, ended_after
+    # Bounded end: the client exits right after the robot is disconnected (Python's slow teardown skipped), as
+    # timed by its own clock; this test's clock also counts the time a loaded machine leaves this process
+    # waiting to be scheduled (once 6 s of it under two parallel pytest runs), so it only bounds it loosely.
+    assert result["exits_at"] is not None and result["exits_at"] - result["fault_at"] < 4.0, result
+    assert ended_after < lost_after + 15.0, ended_after

@@ -47,7 +47,7 @@ def test_a_checkpoint_records_the_loss_of_its_own_step(tmp_path):
     validate(policy, seed=10)  # step 2
     train_steps(policy, 2)
     validate(policy, seed=10)  # step 4
-    at_2, at_4 = policy._validation.history[2], policy._validation.history[4]
+    at_2, at_4 = policy.lifecycle.validation.history[2], policy.lifecycle.validation.history[4]
     assert at_2 != at_4
     policy.save_pretrained(tmp_path / "000004")
     saved = json.loads((tmp_path / "000004" / VALIDATION_FILE).read_text())
@@ -134,7 +134,7 @@ def test_a_run_folder_as_base_path_takes_its_last_checkpoint_and_logs_it(tmp_pat
     assert policy.base_source == str(chosen)
     saved = {k.removeprefix("base."): v for k, v in load_file(chosen / "model.safetensors").items()
              if k.startswith("base.")}
-    assert saved and all(torch.equal(v, policy.base.state_dict()[k]) for k, v in saved.items())
+    assert saved and all(torch.equal(v, policy.model.base.state_dict()[k]) for k, v in saved.items())
     # A folder that is neither a checkpoint nor a run still says where it looked.
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"holds no config.json .*checkpoints/last/pretrained_model"):

@@ -4,9 +4,9 @@ import doctest
 
 import pytest
 
-import benchmarks.bootstrap
-from benchmarks.bootstrap import format_points, paired_difference, verdict
-from benchmarks.report import paired, paired_table
+import benchmarks.harness.bootstrap
+from benchmarks.harness.bootstrap import format_points, paired_difference, verdict
+from benchmarks.harness.report import paired, paired_table
 
 
 def test_per_seed_differences_and_their_mean():
@@ -90,14 +90,14 @@ def test_report_pairs_each_method_with_dp_dit_and_adapted_ones_with_adapted_dp_d
 
 
 def test_the_module_examples_print_what_they_say():
-    failed, attempted = doctest.testmod(benchmarks.bootstrap)
+    failed, attempted = doctest.testmod(benchmarks.harness.bootstrap)
     assert attempted >= 5 and failed == 0
 
 
 def test_the_per_episode_bootstrap_pairs_the_episodes():
     """Identical outcomes give a point interval at 0 (pairing removes the shared episodes' spread), which the
     per-cell bootstrap does not; one discordant episode in 50 moves the mean by 2 points."""
-    from benchmarks.bootstrap import paired_episodes
+    from benchmarks.harness.bootstrap import paired_episodes
 
     outcomes = [1.0] * 20 + [0.0] * 30
     same = paired_episodes(outcomes, outcomes)

@@ -53,7 +53,7 @@ def chain(tmp_path, groups=CHAIN, features=None, **config) -> list[FDPPolicy]:
         policy = FDPPolicy(tiny_config(priority=">".join(groups[: level + 1]), phase="residual",
                                        base_path=str(tmp_path / f"level{level - 1}"), **extra, **config))
         if level < len(groups) - 1:
-            perturbed(policy.residual, seed=level)  # as training would: the levels below stay as loaded
+            perturbed(policy.model.residual, seed=level)  # as training would: the levels below stay as loaded
         policy.save_pretrained(tmp_path / f"level{level}")
         policies.append(policy)
     return [policy.eval() for policy in policies]
@@ -66,11 +66,11 @@ def window(batch):
 @pytest.mark.parametrize(("composition", "zero_layer"), [("blockwise", "conv"), ("blockwise", "linear"), ("output", "conv")])
 def test_a_new_level_predicts_exactly_what_the_level_below_does(tmp_path, composition, zero_layer):
     base, level1, level2 = chain(tmp_path, composition=composition, zero_layer=zero_layer)
-    assert len(level2.frozen_residuals) == 1 and len(level1.frozen_residuals) == 0
-    for a, b, c in zip(base.base.state_dict().values(), level1.base.state_dict().values(),
-                       level2.base.state_dict().values(), strict=True):
+    assert len(level2.model.frozen_residuals) == 1 and len(level1.model.frozen_residuals) == 0
+    for a, b, c in zip(base.model.base.state_dict().values(), level1.model.base.state_dict().values(),
+                       level2.model.base.state_dict().values(), strict=True):
         assert torch.equal(a, b) and torch.equal(b, c)
-    for frozen, trained in zip(level2.frozen_residuals[0].state_dict().values(), level1.residual.state_dict().values(),
+    for frozen, trained in zip(level2.model.frozen_residuals[0].state_dict().values(), level1.model.residual.state_dict().values(),
                                strict=True):
         assert torch.equal(frozen, trained)
     observations = window(random_batch())
@@ -79,22 +79,22 @@ def test_a_new_level_predicts_exactly_what_the_level_below_does(tmp_path, compos
     assert torch.equal(chunks[2], chunks[1])  # bit for bit, before any update
     assert not torch.allclose(chunks[1], chunks[0])  # level 1 does move the base's actions
     # Level 2 reads the camera (its encodings are live); levels 0 and 1 never do.
-    obs = level2._observations(observations)
+    obs = level2.prepare_observations(observations)
     recoloured = dict(obs, **{IMAGE: torch.rand_like(obs[IMAGE])})
-    assert not torch.equal(level2.residual.encode(obs), level2.residual.encode(recoloured))
-    assert torch.equal(level1._context(obs)[1][0], level1._context(recoloured)[1][0])
+    assert not torch.equal(level2.model.residual.encode(obs), level2.model.residual.encode(recoloured))
+    assert torch.equal(level1.model.encode(obs)[1][0], level1.model.encode(recoloured)[1][0])
 
 
 def test_any_number_of_groups_chains_level_by_level(tmp_path):
     policies = chain(tmp_path, groups=("prop", "env-state", TACTILE, "vision"), features=WITH_TACTILE)
     top = policies[-1]
-    assert [len(p.frozen_residuals) for p in policies[1:]] == [0, 1, 2]
+    assert [len(p.model.frozen_residuals) for p in policies[1:]] == [0, 1, 2]
     observations = window(random_batch())
     observations[TACTILE] = torch.randn(4, 2, 6)
     noise = torch.randn(4, 16, ACTION_DIM)
     chunks = [p.predict_action_chunk(observations, noise=noise.clone()) for p in policies]
     assert torch.equal(chunks[3], chunks[2]) and not torch.allclose(chunks[2], chunks[1])
-    assert [list(level.tokenizer.keys) for level in top.residual_levels] == [
+    assert [list(level.tokenizer.keys) for level in top.model.residual_levels] == [
         [STATE, ENV], [STATE, ENV, TACTILE], [STATE, ENV, TACTILE, IMAGE]]
 
 
@@ -102,29 +102,29 @@ def test_any_number_of_groups_chains_level_by_level(tmp_path):
 def test_training_a_level_keeps_every_lower_level_bit_identical(tmp_path, composition):
     *_, level2 = chain(tmp_path, composition=composition)
     level2.train()
-    frozen = {name: p.clone() for name, p in level2.named_parameters() if not name.startswith("residual.")}
-    assert frozen and not level2.base.training and not level2.frozen_residuals.training
+    frozen = {name: p.clone() for name, p in level2.model.named_parameters() if not name.startswith("residual.")}
+    assert frozen and not level2.model.base.training and not level2.model.frozen_residuals.training
     optimizer = torch.optim.AdamW(level2.get_optim_params(), lr=1e-3, weight_decay=1e-3)
     optimized = {id(p) for group in optimizer.param_groups for p in group["params"]}
-    assert optimized == {id(p) for p in level2.residual.parameters()}
-    before = {name: p.clone() for name, p in level2.residual.named_parameters()}
+    assert optimized == {id(p) for p in level2.model.residual.parameters()}
+    before = {name: p.clone() for name, p in level2.model.residual.named_parameters()}
     for step in range(3):
         loss, _ = level2.forward(random_batch(seed=step))
         optimizer.zero_grad()
         loss.backward()
-        assert all(p.grad is None for name, p in level2.named_parameters() if name in frozen)
+        assert all(p.grad is None for name, p in level2.model.named_parameters() if name in frozen)
         optimizer.step()
         level2.update()
-    for name, p in level2.named_parameters():
+    for name, p in level2.model.named_parameters():
         if name in frozen:
             assert torch.equal(p, frozen[name]), name
-    assert any(not torch.equal(p, before[name]) for name, p in level2.residual.named_parameters())
+    assert any(not torch.equal(p, before[name]) for name, p in level2.model.residual.named_parameters())
 
 
 def test_the_loss_of_a_level_is_the_chained_objective(tmp_path):
     """``||eps - eps_theta - eps_1 - eps_2||^2`` (output composition, by hand)."""
     base, level1, level2 = chain(tmp_path, composition="output")
-    perturbed(level2.residual, seed=7)
+    perturbed(level2.model.residual, seed=7)
     batch = random_batch()
     level2.train()
     torch.manual_seed(3)
@@ -132,17 +132,17 @@ def test_the_loss_of_a_level_is_the_chained_objective(tmp_path):
     torch.manual_seed(3)
     noise = torch.randn_like(batch["action"])
     t = torch.randint(0, 100, (4,))
-    x_t = level2.noise_scheduler.add_noise(batch["action"], noise, t)
-    obs = level2._observations(batch)
-    eps_theta = base.base(x_t, t, base.base.encode(obs))
-    eps_1 = level1.residual(x_t, t, level1.residual.encode(obs))
-    eps_2 = level2.residual(x_t, t, level2.residual.encode(obs))
+    x_t = level2.model.noise_scheduler.add_noise(batch["action"], noise, t)
+    obs = level2.prepare_observations(batch)
+    eps_theta = base.model.base(x_t, t, base.model.base.encode(obs))
+    eps_1 = level1.model.residual(x_t, t, level1.model.residual.encode(obs))
+    eps_2 = level2.model.residual(x_t, t, level2.model.residual.encode(obs))
     assert torch.allclose(loss, ((noise - eps_theta - eps_1 - eps_2) ** 2).mean(), atol=1e-6)
 
 
 def test_a_saved_level_is_self_contained(tmp_path):
     *_, level2 = chain(tmp_path)
-    perturbed(level2.residual, seed=5)
+    perturbed(level2.model.residual, seed=5)
     level2.save_pretrained(tmp_path / "top")
     loaded = FDPPolicy.from_pretrained(tmp_path / "top").eval()
     assert loaded.config.base_source == str(tmp_path / "level1") and loaded.config.base_path is None
@@ -157,9 +157,9 @@ def test_a_level_can_be_adapted_with_its_groups(tmp_path):
     *_, level2 = chain(tmp_path)
     level2.save_pretrained(tmp_path / "top")
     adapted = FDPPolicy(tiny_config(priority="prop>env-state>vision", phase="residual", base_path=str(tmp_path / "top")))
-    assert len(adapted.frozen_residuals) == 1
-    assert {name for name, p in adapted.named_parameters() if p.requires_grad} == {
-        f"residual.{name}" for name, _ in adapted.residual.named_parameters()}
+    assert len(adapted.model.frozen_residuals) == 1
+    assert {name for name, p in adapted.model.named_parameters() if p.requires_grad} == {
+        f"residual.{name}" for name, _ in adapted.model.residual.named_parameters()}
 
 
 @pytest.mark.parametrize(
@@ -200,7 +200,7 @@ def test_a_failed_input_drops_only_the_levels_that_read_it(tmp_path, caplog):
     """A failed camera (group 2) leaves the base and level 1 acting; a missing env-state (group 1)
     leaves the base alone."""
     base, level1, level2 = chain(tmp_path)
-    perturbed(level2.residual, seed=9)
+    perturbed(level2.model.residual, seed=9)
     observations = window(random_batch())
     noise = torch.randn(4, 16, ACTION_DIM)
 

@@ -131,7 +131,7 @@ def test_residual_takes_unset_architecture_fields_from_the_base_and_rejects_expl
     assert config.action_delta_indices == list(range(-1, 11))  # the dataset window is the base's
     assert (config.n_layers, config.dim_model, config.horizon, config.crop_shape) == (3, 32, 12, (28, 28))
     policy = FDPPolicy(config)
-    assert len(policy.base.dit.blocks) == len(policy.residual.blocks) == 3
+    assert len(policy.model.base.dit.blocks) == len(policy.model.residual.blocks) == 3
     FDPPolicy(tiny_config(phase="residual", base_path=str(tmp_path / "base"), **like_the_base))  # agreeing flags
     for flag, value in (("n_layers", 12), ("n_layers", 4), ("horizon", 16), ("crop_shape", (24, 24))):
         explicit = tiny_config(phase="residual", base_path=str(tmp_path / "base"), **{**like_the_base, flag: value})
@@ -238,7 +238,7 @@ def test_adapting_an_fdp_checkpoint_starts_from_its_base_and_residual(tmp_path):
     fdp.eval()
     adapted = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="residual", base_path=str(tmp_path / "fdp")))
     assert all(torch.equal(v, fdp.state_dict()[k]) for k, v in adapted.state_dict().items())
-    assert not any(p.requires_grad for p in adapted.base.parameters())
+    assert not any(p.requires_grad for p in adapted.model.base.parameters())
     with pytest.raises(ValueError, match="composition=blockwise"):
         FDPPolicy(
             tiny_config(

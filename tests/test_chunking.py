@@ -69,7 +69,7 @@ def test_the_committed_actions_equal_the_left_over(tmp_path, composition, delay)
         tiny_config(priority="prop>vision,env-state", phase="residual", composition=composition, base_path=str(tmp_path / "base"))
     )
     with torch.no_grad():
-        for p in policy.residual.parameters():
+        for p in policy.model.residual.parameters():
             p.add_(0.05 * torch.randn_like(p))
     policy.eval()
     policy.config.rtc_config = RTCConfig(execution_horizon=6, prefix_attention_schedule=RTCAttentionSchedule.LINEAR)
@@ -120,7 +120,7 @@ def test_lerobot_rollout_runs_fdp_with_rtc_on_the_simulated_fr3(tmp_path):
     import sys
     from pathlib import Path
 
-    from benchmarks.chunk_boundaries import record
+    from benchmarks.harness.fr3_reach import record
 
     bin_dir = Path(sys.executable).parent
     env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}

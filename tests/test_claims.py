@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from benchmarks.claims import DP_DIT, E1_CLAIMS, E2_CLAIMS, PROP_FIRST, VISION_FIRST, Claim, evaluate, markdown
+from benchmarks.harness.claims import DP_DIT, E1_CLAIMS, E2_CLAIMS, PROP_FIRST, VISION_FIRST, Claim, evaluate, markdown
 
 
 def row(placement, seed, method, priority, shift, success, episodes=50):
@@ -62,7 +62,7 @@ def test_the_cli_names_the_flag_of_a_missing_root_and_writes_the_table(tmp_path)
     narrow.mkdir()
     (narrow / "results.json").write_text(json.dumps([row("narrow", 0, "dp_dit", "", "occlusion", 60.0),
                                                      row("narrow", 0, "fdp_blockwise", "prop>vision", "occlusion", 64.0)]))
-    command = [sys.executable, "-m", "benchmarks.claims", "--narrow", str(narrow), "--wide", str(wide)]
+    command = [sys.executable, "-m", "benchmarks.harness.claims", "--narrow", str(narrow), "--wide", str(wide)]
     missing = subprocess.run(command, capture_output=True, text=True)
     assert missing.returncode == 2 and f"--wide: {wide / 'results.json'} does not exist" in missing.stderr
     wide.mkdir()
@@ -92,7 +92,7 @@ def test_e2_judges_both_orders_against_dp_dit_on_the_lowdim_root_alone(tmp_path)
                                                      ("fdp_blockwise", "env-state>prop", 80.0 + 2 * s),
                                                      ("fdp_blockwise", "prop>env-state", 60.0 + 2 * s))]
     (lowdim / "results.json").write_text(json.dumps(rows))
-    done = subprocess.run([sys.executable, "-m", "benchmarks.claims", "--lowdim", str(lowdim)],
+    done = subprocess.run([sys.executable, "-m", "benchmarks.harness.claims", "--lowdim", str(lowdim)],
                           capture_output=True, text=True, check=True)
     lines = [line for line in done.stdout.splitlines() if "15 points" in line]
     assert len(lines) == len(E2_CLAIMS) == 2 and all("| default | none (pre-registered) |" in line for line in lines)
@@ -102,5 +102,5 @@ def test_e2_judges_both_orders_against_dp_dit_on_the_lowdim_root_alone(tmp_path)
     assert "FDP `prop>env-state` − DP-DiT | 3 | +0 / +0 / +0 | 0.0 | -10.7 to +10.7 |" in second
     assert second.endswith("| cannot be told apart at this scale; the paper's +15 is above the interval |")
     assert "vision" not in done.stdout.split("\n", 2)[2]  # no E1 claim without E1's roots
-    nothing = subprocess.run([sys.executable, "-m", "benchmarks.claims"], capture_output=True, text=True)
+    nothing = subprocess.run([sys.executable, "-m", "benchmarks.harness.claims"], capture_output=True, text=True)
     assert nothing.returncode == 2 and "give at least one root: --narrow and --wide (E1), --lowdim (E2)" in nothing.stderr

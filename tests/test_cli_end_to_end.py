@@ -107,8 +107,8 @@ def test_base_then_residual_through_lerobot_train(base_checkpoint, tmp_path):
 
     policy = FDPPolicy.from_pretrained(checkpoint)
     base = FDPPolicy.from_pretrained(base_checkpoint)
-    for key, value in base.base.state_dict().items():
-        assert torch.equal(policy.base.state_dict()[key], value), key
+    for key, value in base.model.base.state_dict().items():
+        assert torch.equal(policy.model.base.state_dict()[key], value), key
     # The frozen base sees the base's normalisation, not the shifted dataset's.
     fdp_stats, base_stats = load_normalizer_stats(str(checkpoint)), load_normalizer_stats(str(base_checkpoint))
     for key in ("observation.state", "action"):

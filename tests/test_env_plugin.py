@@ -164,7 +164,7 @@ def test_search_refuses_an_env_without_is_success(plugin, tmp_path, capsys):
 
 def test_the_benchmark_runner_refuses_an_env_without_is_success(plugin, tmp_path, monkeypatch):
     """The runner reads pc_success too: it checks each env type and task once, before any lerobot-eval."""
-    from benchmarks.runner import Runner, Task
+    from benchmarks.harness.runner import Runner, Task
 
     calls = []
     monkeypatch.setattr(Runner, "_run", lambda self, command, log, output: calls.append(command))

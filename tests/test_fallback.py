@@ -34,7 +34,7 @@ def residual(base_dir, composition="blockwise", **config):
     policy = FDPPolicy(tiny_config(priority=PRIORITY, phase="residual", composition=composition,
                                    base_path=str(base_dir), **config))
     with torch.no_grad():
-        for p in policy.residual.parameters():
+        for p in policy.model.residual.parameters():
             p.add_(0.05 * torch.randn_like(p))
     return policy.eval()
 
@@ -86,7 +86,7 @@ def test_a_failed_camera_sample_acts_on_the_base_and_the_others_do_not(base_dir,
         broken[CAMERA][1, -1] = value  # the whole newest frame of sample 1
     policy = residual(base_dir)
     out = chunk(policy, broken)
-    assert policy._monitor.episode["fallback_chunks"] == 1 and policy._monitor.episode["chunks"] == 2
+    assert policy.monitor.episode["fallback_chunks"] == 1 and policy.monitor.episode["chunks"] == 2
     composed, base_alone = chunk(policy, batch), chunk(residual(base_dir, residual_scale=0.0), batch)
     assert torch.equal(out[0], composed[0])  # sample 0 is healthy: the composition, bit for bit
     assert torch.allclose(out[1], base_alone[1], atol=1e-5)  # sample 1: the base alone
@@ -100,7 +100,7 @@ def test_a_missing_camera_falls_back_through_select_action(base_dir, caplog):
         for frame in [frames[0], without[1], without[0], without[1]]:  # the camera goes at the 2nd step
             action = policy.select_action(frame)
             assert action.shape == (1, ACTION_DIM) and torch.isfinite(action).all()
-    assert policy._monitor.episode["fallback_chunks"] == 1  # the second chunk, sampled at step 3
+    assert policy.monitor.episode["fallback_chunks"] == 1  # the second chunk, sampled at step 3
     warnings = [r.getMessage() for r in caplog.records if "failed (missing)" in r.getMessage()]
     assert len(warnings) == 1 and CAMERA in warnings[0] and "base alone" in warnings[0]
 
@@ -117,7 +117,7 @@ def test_each_failure_is_logged_once_per_episode_and_summarised_at_reset(base_di
     messages = [r.getMessage() for r in caplog.records]
     assert sum("failed (constant)" in m for m in messages) == 2  # once in each episode
     assert "FDP fallback: 3 of 3 chunks acted on the base alone (observation.images.top: constant x3)" in messages
-    assert policy._monitor.total["fallback_chunks"] == 4
+    assert policy.monitor.total["fallback_chunks"] == 4
 
 
 def test_a_frozen_camera_falls_back_after_frozen_input_steps(base_dir):
@@ -125,14 +125,14 @@ def test_a_frozen_camera_falls_back_after_frozen_input_steps(base_dir):
     frame = {key: value[:, -1] for key, value in window(batch_size=1).items()}
     for step in range(6):  # the same frame: identical for 1, 2, 3, 4, ... observations
         policy.select_action(frame)
-        assert policy._monitor.episode["fallback_chunks"] == max(0, step - 2)
+        assert policy.monitor.episode["fallback_chunks"] == max(0, step - 2)
     moving = {**frame, CAMERA: frame[CAMERA] + 0.01}
     policy.select_action(moving)  # a new frame: healthy again
-    assert policy._monitor.episode["fallback_chunks"] == 3
+    assert policy.monitor.episode["fallback_chunks"] == 3
     by_default = residual(base_dir, n_action_steps=1)  # off by default: simulated cameras repeat frames
     for _ in range(40):
         by_default.select_action(frame)
-    assert by_default._monitor.episode["fallback_chunks"] == 0
+    assert by_default.monitor.episode["fallback_chunks"] == 0
 
 
 def test_error_mode_raises_naming_the_key_and_the_reason(base_dir):
@@ -171,7 +171,7 @@ def test_dp_dit_acts_on_a_blank_image():
     batch = window()
     batch[CAMERA][:] = 0.0
     assert torch.isfinite(chunk(policy, batch)).all()
-    assert policy._monitor.episode["chunks"] == 0
+    assert policy.monitor.episode["chunks"] == 0
 
 
 @pytest.mark.parametrize(

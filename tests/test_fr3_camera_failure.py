@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.chunk_boundaries import record
+from benchmarks.harness.fr3_reach import record
 
 pytestmark = pytest.mark.slow
 

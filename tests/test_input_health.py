@@ -31,7 +31,7 @@ def test_a_chained_batch_gives_each_sample_what_it_gives_alone(tmp_path):
     """Sample 0 a NaN camera (group 2), sample 1 a NaN env-state (group 1): each sample's chunk in the
     batch is the one it gets alone: level 1 for sample 0, the base for sample 1."""
     base, level1, level2 = chain(tmp_path)
-    perturbed(level2.residual, seed=9)
+    perturbed(level2.model.residual, seed=9)
     observations = window()
     observations[IMAGE][0, -1, 0, 3, 3] = float("nan")
     observations[ENV][1, 0, 1] = float("nan")
@@ -101,7 +101,7 @@ def _train_residual(base_dir, images: torch.Tensor, steps: int = 2, **config) ->
         optimizer.step()
         policy.update()
     with torch.no_grad():
-        for p in policy.residual.parameters():
+        for p in policy.model.residual.parameters():
             p.add_(0.05 * torch.randn_like(p))  # a residual that visibly changes the chunk
     return policy.eval()
 
@@ -132,11 +132,11 @@ def test_a_constant_frame_like_the_training_frames_is_acted_on(base_dir, tmp_pat
     base_alone.config.residual_scale = 0.0
     with caplog.at_level(logging.WARNING):
         acted = chunk(policy, grey, noise)
-    assert policy._monitor.episode["fallback_chunks"] == 0 and "failed (constant)" not in caplog.text
+    assert policy.monitor.episode["fallback_chunks"] == 0 and "failed (constant)" not in caplog.text
     assert (acted - chunk(base_alone, grey, noise)).abs().max() > 1e-3  # the residual acted
     black = {**grey, IMAGE: uniform([0.0])}
     chunk(policy, black, noise)
-    assert policy._monitor.episode["fallback_chunks"] == 1 and "failed (constant)" in caplog.text
+    assert policy.monitor.episode["fallback_chunks"] == 1 and "failed (constant)" in caplog.text
 
 
 def test_a_black_frame_on_a_textured_scene_still_falls_back(base_dir):
@@ -145,7 +145,7 @@ def test_a_black_frame_on_a_textured_scene_still_falls_back(base_dir):
     assert float(policy.constant_frames.seen_0) == 0.0
     for level in (0.0, 0.5):
         chunk(policy, {**window(batch_size=1), IMAGE: uniform([level])}, torch.randn(1, 16, ACTION_DIM))
-    assert policy._monitor.episode["fallback_chunks"] == 2
+    assert policy.monitor.episode["fallback_chunks"] == 2
 
 
 def test_the_constant_check_modes(base_dir):
@@ -156,7 +156,7 @@ def test_the_constant_check_modes(base_dir):
     for mode in ("unseen", "any", "off"):
         policy = _train_residual(base_dir, trained, steps=1, constant_input_check=mode)
         chunk(policy, grey, noise)
-        counts[mode] = policy._monitor.episode["fallback_chunks"]
+        counts[mode] = policy.monitor.episode["fallback_chunks"]
     assert counts == {"unseen": 0, "any": 1, "off": 0}
     with pytest.raises(ValueError, match="--policy.constant_input_check='sometimes' is not one of unseen, any, off"):
         tiny_config(constant_input_check="sometimes")

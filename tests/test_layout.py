@@ -127,7 +127,7 @@ def test_base_defaults_cover_every_base_defined_field_but_the_crop():
 @pytest.mark.slow  # a subprocess
 def test_no_module_uses_an_undefined_or_unused_name():
     """Pyflakes' rules (ruff's ``F``) over every Python file: an undefined name fails only when its line
-    runs (``benchmarks/evidence.py`` once printed its final table with functions moved to another module)."""
+    runs (``benchmarks/experiments/evidence.py`` once printed its final table with functions moved to another module)."""
     root = PACKAGE.parent
     folders = ["lerobot_fdp", "lerobot_policy_fdp", "benchmarks", "examples", "tests"]
     result = subprocess.run([sys.executable, "-m", "ruff", "check", "--select", "F", "--no-cache", *folders],

@@ -99,11 +99,13 @@ from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
 policy = FDPPolicy(tiny_config(priority="prop>vision,env-state")).train()
 policy.forward(random_batch())
+policy.update()
 assert process_group._HELD == [], "held a process group that does not exist"
 dist.init_process_group("gloo", init_method="file://" + sys.argv[1], rank=0, world_size=1)
 world = dist.group.WORLD
 model = torch.nn.parallel.DistributedDataParallel(policy)
 model(random_batch())[0].backward()
+policy.update()  # lerobot-train's after the optimizer step
 dist.destroy_process_group()  # as accelerate's end_training does, then train() returns:
 del model  # the Reducer's reference goes; the group must not be destroyed with it
 assert len(process_group._HELD) == 1 and process_group._HELD[0] is world, process_group._HELD
@@ -113,7 +115,7 @@ print("held until exit", flush=True)
 
 def test_a_training_step_holds_the_process_group_so_that_the_reducer_does_not_destroy_it(tmp_path):
     """The workaround for the gloo deadlock at the end of a multi-process run (``process_group.py``):
-    the first training step holds the default group, so the DDP Reducer freed when ``train()``
+    the first training step (its ``update()``) holds the default group, so the DDP Reducer freed when ``train()``
     returns does not destroy it; the exit handler releases it and the process ends."""
     env = {**ENV, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
     result = subprocess.run([sys.executable, "-c", HOLD_SCRIPT, str(tmp_path / "store")], capture_output=True,
@@ -248,7 +250,7 @@ def assert_same_weights(run: Path, other: Path) -> None:
     assert moved > 30 * WEIGHT_ATOL, moved
     policies = [FDPPolicy.from_pretrained(checkpoint(r, STEPS)) for r in (run, other)]
     torch.testing.assert_close(predictions(policies[0]), predictions(policies[1]), rtol=0, atol=1e-5)
-    invariant = [p for name, p in policies[0].named_parameters() if OUTPUT_INVARIANT.fullmatch(name)]
+    invariant = [p for name, p in policies[0].model.named_parameters() if OUTPUT_INVARIANT.fullmatch(name)]
     if invariant:  # they really do not matter: shift them by a lot
         before = predictions(policies[0])
         with torch.no_grad():

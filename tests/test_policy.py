@@ -74,7 +74,7 @@ def test_validation_scores_every_round_on_the_same_draws():
         policy.eval()
         losses = [policy.forward(batch)[0] for batch in batches]
         policy.train()  # closes the round
-        return losses, policy._validation.last
+        return losses, policy.lifecycle.validation.last
 
     first_losses, first = validation_round()
     torch.manual_seed(123)  # the global RNG must not matter
@@ -108,7 +108,7 @@ def test_a_feature_named_in_no_group_is_never_read(tmp_path):
     base.save_pretrained(tmp_path / "base")
     fdp = FDPPolicy(tiny_config(priority="prop>vision", phase="residual", base_path=str(tmp_path / "base")))
     with torch.no_grad():  # a live residual: its zero layers no longer hide anything
-        for p in fdp.residual.parameters():
+        for p in fdp.model.residual.parameters():
             p.add_(0.01 * torch.randn_like(p))
     fdp.eval()
     obs = observations(random_batch())
@@ -129,17 +129,17 @@ def test_untrained_residual_leaves_the_base_prediction_unchanged(tmp_path, compo
     base, base_dir = save_base(tmp_path)
     fdp = residual_policy(base_dir, composition=composition, zero_layer=zero_layer)
     base.eval(), fdp.eval()
-    obs = fdp._observations(observations(random_batch()))
+    obs = fdp.prepare_observations(observations(random_batch()))
     x = torch.randn(4, 16, ACTION_DIM)
     t = torch.randint(0, 100, (4,))
-    eps_base = base._predicted_noise(x, t, base._context(obs))
-    eps_fdp = fdp._predicted_noise(x, t, fdp._context(obs))
+    eps_base = base.model.noise(x, t, base.model.encode(obs))
+    eps_fdp = fdp.model.noise(x, t, fdp.model.encode(obs))
     assert torch.equal(eps_base, eps_fdp)
     # ...but the residual does see the de-prioritised modalities: its block outputs are live.
     if composition == "blockwise":
-        tokens = fdp.residual.encode(obs)
+        tokens = fdp.model.residual.encode(obs)
         shifted = dict(obs, **{"observation.images.top": torch.rand_like(obs["observation.images.top"])})
-        assert not torch.equal(tokens, fdp.residual.encode(shifted))
+        assert not torch.equal(tokens, fdp.model.residual.encode(shifted))
 
 
 @pytest.mark.parametrize("composition", ["blockwise", "output", "poco"])
@@ -147,21 +147,21 @@ def test_residual_trains_while_the_base_stays_bit_identical(tmp_path, compositio
     _, base_dir = save_base(tmp_path)
     fdp = residual_policy(base_dir, composition=composition)
     fdp.train()
-    frozen = {name: p.clone() for name, p in fdp.base.named_parameters()}
+    frozen = {name: p.clone() for name, p in fdp.model.base.named_parameters()}
     optimizer = torch.optim.AdamW(fdp.get_optim_params(), lr=1e-3, weight_decay=1e-3)
     optimized = {id(p) for group in optimizer.param_groups for p in group["params"]}
-    assert optimized.isdisjoint(id(p) for p in fdp.base.parameters())
-    assert not fdp.base.training and not any(p.requires_grad for p in fdp.base.parameters())
+    assert optimized.isdisjoint(id(p) for p in fdp.model.base.parameters())
+    assert not fdp.model.base.training and not any(p.requires_grad for p in fdp.model.base.parameters())
     for step in range(3):
         loss, _ = fdp.forward(random_batch(seed=step))
         optimizer.zero_grad()
         loss.backward()
-        grads = [p.grad for p in fdp.residual.parameters() if p.grad is not None]
+        grads = [p.grad for p in fdp.model.residual.parameters() if p.grad is not None]
         assert grads and max(g.abs().max().item() for g in grads) > 0
-        assert all(p.grad is None for p in fdp.base.parameters())
+        assert all(p.grad is None for p in fdp.model.base.parameters())
         optimizer.step()
         fdp.update()
-    for name, p in fdp.base.named_parameters():
+    for name, p in fdp.model.base.named_parameters():
         assert torch.equal(p, frozen[name]), name
 
 
@@ -169,7 +169,7 @@ def test_residual_loss_is_the_factorised_objective(tmp_path):
     base, base_dir = save_base(tmp_path)
     fdp = residual_policy(base_dir, composition="output")
     with torch.no_grad():  # make the residual non-zero
-        for p in fdp.residual.parameters():
+        for p in fdp.model.residual.parameters():
             p.add_(0.05 * torch.randn_like(p))
     batch = random_batch()
     torch.manual_seed(3)
@@ -178,10 +178,10 @@ def test_residual_loss_is_the_factorised_objective(tmp_path):
     torch.manual_seed(3)
     noise = torch.randn_like(batch["action"])
     t = torch.randint(0, 100, (4,))
-    x_t = fdp.noise_scheduler.add_noise(batch["action"], noise, t)
-    obs = fdp._observations(batch)
-    eps_theta = base.eval().base(x_t, t, base.base.encode(obs))
-    eps_phi = fdp.residual(x_t, t, fdp.residual.encode(obs))
+    x_t = fdp.model.noise_scheduler.add_noise(batch["action"], noise, t)
+    obs = fdp.prepare_observations(batch)
+    eps_theta = base.eval().model.base(x_t, t, base.model.base.encode(obs))
+    eps_phi = fdp.model.residual(x_t, t, fdp.model.residual.encode(obs))
     assert torch.allclose(loss, ((noise - eps_theta - eps_phi) ** 2).mean(), atol=1e-6)
 
 
@@ -196,10 +196,10 @@ def test_sampling_encodes_once_per_chunk_and_denoises_once_per_ddim_step(tmp_pat
 
         return hook
 
-    fdp.base.encoder.register_forward_hook(counter("base_encoder"))
-    fdp.base.dit.register_forward_hook(counter("base_dit"))
-    fdp.residual.tokenizer.register_forward_hook(counter("residual_tokenizer"))
-    fdp.residual.register_forward_hook(counter("residual"))
+    fdp.model.base.encoder.register_forward_hook(counter("base_encoder"))
+    fdp.model.base.dit.register_forward_hook(counter("base_dit"))
+    fdp.model.residual.tokenizer.register_forward_hook(counter("residual_tokenizer"))
+    fdp.model.residual.register_forward_hook(counter("residual"))
     frame = {key: value[:, -1] for key, value in observations(random_batch(batch_size=1)).items()}
     fdp.reset()
     actions = [fdp.select_action(frame) for _ in range(8)]  # two chunks of 4
@@ -232,7 +232,7 @@ def test_cfg_drops_the_weaker_modality_at_the_configured_rate():
         assert set(drop) == {"observation.environment_state"}  # the de-prioritised group only
         dropped.append(drop["observation.environment_state"].float().mean().item())
 
-    policy.base.encoder.register_forward_hook(spy, with_kwargs=True)
+    policy.model.base.encoder.register_forward_hook(spy, with_kwargs=True)
     for _ in range(50):
         policy.forward(random_batch(batch_size=64))
     assert abs(sum(dropped) / len(dropped) - 0.2) < 0.03
@@ -255,9 +255,9 @@ def test_cfg_drops_the_whole_deprioritised_group_at_once():
     def encode(observations, drop=None):
         masks.append(drop)
         batch = observations["observation.state"].shape[0]
-        return policy.base.dit.embed_condition(torch.zeros(batch, policy.base.encoder.out_dim))  # (B, D)
+        return policy.model.base.dit.embed_condition(torch.zeros(batch, policy.model.base.encoder.out_dim))  # (B, D)
 
-    policy.base.encode = encode
+    policy.model.base.encode = encode
     batch = random_batch(batch_size=512)
     batch[wrist] = torch.rand(512, 2, *IMAGE_SHAPE, generator=torch.Generator().manual_seed(1))
     for _ in range(20):
@@ -271,12 +271,12 @@ def test_cfg_drops_the_whole_deprioritised_group_at_once():
 def test_cfg_with_zero_weight_equals_the_conditional_model():
     torch.manual_seed(0)
     policy = FDPPolicy(tiny_config(priority="prop>vision,env-state", phase="cfg", cfg_weight=0.0)).eval()
-    obs = policy._observations(observations(random_batch()))
+    obs = policy.prepare_observations(observations(random_batch()))
     x, t = torch.randn(4, 16, ACTION_DIM), torch.randint(0, 100, (4,))
-    conditional = policy.base(x, t, policy.base.encode(obs))
-    assert torch.allclose(policy._predicted_noise(x, t, policy._context(obs)), conditional, atol=1e-6)
+    conditional = policy.model.base(x, t, policy.model.base.encode(obs))
+    assert torch.allclose(policy.model.noise(x, t, policy.model.encode(obs)), conditional, atol=1e-6)
     policy.config.cfg_weight = 0.1
-    guided = policy._predicted_noise(x, t, policy._context(obs))
+    guided = policy.model.noise(x, t, policy.model.encode(obs))
     assert not torch.allclose(guided, conditional, atol=1e-6)
 
 
@@ -284,9 +284,9 @@ def test_poco_with_zero_weight_equals_the_base(tmp_path):
     base, base_dir = save_base(tmp_path)
     poco = residual_policy(base_dir, composition="poco", poco_weight=0.0).eval()
     base.eval()
-    obs = poco._observations(observations(random_batch()))
+    obs = poco.prepare_observations(observations(random_batch()))
     x, t = torch.randn(4, 16, ACTION_DIM), torch.randint(0, 100, (4,))
-    assert torch.equal(poco._predicted_noise(x, t, poco._context(obs)), base._predicted_noise(x, t, base._context(obs)))
+    assert torch.equal(poco.model.noise(x, t, poco.model.encode(obs)), base.model.noise(x, t, base.model.encode(obs)))
 
 
 def test_ema_weights_are_used_in_eval_and_restored_for_training():
@@ -302,7 +302,7 @@ def test_ema_weights_are_used_in_eval_and_restored_for_training():
     policy.eval()
     shadow = [p.clone() for p in policy.get_optim_params()]
     assert any(not torch.equal(a, b) for a, b in zip(trained, shadow, strict=True))
-    assert all(torch.equal(s, e) for s, e in zip(shadow, policy._ema.shadow_params, strict=True))
+    assert all(torch.equal(s, e) for s, e in zip(shadow, policy.lifecycle.ema.shadow_params, strict=True))
     policy.train()
     assert all(torch.equal(a, b) for a, b in zip(trained, policy.get_optim_params(), strict=True))
 
@@ -348,7 +348,7 @@ def test_paper_sized_parameter_counts():
         device="cpu",
     )
     with torch.device("meta"):
-        base = FDPPolicy(config).base
+        base = FDPPolicy(config).model.base
         conv, linear = (
             BlockwiseResidual(features, 3, 15, 9, 384, 12, 6, zero_layer=kind) for kind in ("conv", "linear")
         )

@@ -69,7 +69,7 @@ def test_bf16_training_keeps_float32_weights_ema_and_optimizer_state_and_a_finit
         optimizer.step()
         policy.update()
     assert {p.dtype for p in policy.parameters()} == {torch.float32}
-    assert {p.dtype for p in policy._ema.shadow_params} == {torch.float32}
+    assert {p.dtype for p in policy.lifecycle.ema.shadow_params} == {torch.float32}
     assert {v.dtype for state in optimizer.state.values() for v in state.values() if v.ndim} == {torch.float32}
     policy.eval()
     chunk = policy.predict_action_chunk(observations())
@@ -78,7 +78,7 @@ def test_bf16_training_keeps_float32_weights_ema_and_optimizer_state_and_a_finit
 
 def test_the_frozen_base_stays_bit_identical_through_bf16_residual_training(base_dir):
     policy = make(base_dir, "bfloat16", priority="prop>env-state", phase="residual")
-    before = copy.deepcopy(policy.base.state_dict())
+    before = copy.deepcopy(policy.model.base.state_dict())
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
     policy.train()
     for step in range(3):
@@ -86,8 +86,8 @@ def test_the_frozen_base_stays_bit_identical_through_bf16_residual_training(base
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    assert all(torch.equal(before[k], v) for k, v in policy.base.state_dict().items())
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.residual.parameters())
+    assert all(torch.equal(before[k], v) for k, v in policy.model.base.state_dict().items())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.model.residual.parameters())
 
 
 # The tolerance a bf16 chunk holds against fp32's for the same weights and noise (actions live in
@@ -118,12 +118,12 @@ def test_modulations_computed_for_all_ddim_steps_at_once_match_per_step(base_dir
     with torch.no_grad():
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p))
-        context = policy._context(policy._observations(observations()))
+        context = policy.model.encode(policy.prepare_observations(observations()))
         x = torch.randn(4, 16, ACTION_DIM)
-        for t, modulations in zip(policy.sampler.timesteps, policy._step_modulations(context), strict=True):
+        for t, modulations in zip(policy.model.sampler.timesteps, policy.model.step_modulations(context), strict=True):
             timesteps = torch.full((4,), int(t))
-            per_step = policy._predicted_noise(x, timesteps, context)
-            ahead = policy._predicted_noise(x, timesteps, context, modulations)
+            per_step = policy.model.noise(x, timesteps, context)
+            ahead = policy.model.noise(x, timesteps, context, modulations)
             torch.testing.assert_close(ahead, per_step, rtol=0, atol=1e-5)
 
 
@@ -139,11 +139,11 @@ def test_the_compiled_denoising_step_matches_the_eager_one(base_dir):
     noise = torch.randn(4, 16, ACTION_DIM, generator=torch.Generator().manual_seed(5))
     expected = eager.predict_action_chunk(observations(), noise=noise)
     torch.testing.assert_close(compiled.predict_action_chunk(observations(), noise=noise), expected, rtol=0, atol=1e-4)
-    assert compiled._compiled_denoiser is not None and eager._compiled_denoiser is None
+    assert compiled.model._compiled_noise is not None and eager.model._compiled_noise is None
 
 
 def test_the_ema_is_diffusers_own():
     """The EMA shadow is diffusers' ``EMAModel``: float32 copies of the trainable parameters."""
     policy = FDPPolicy(tiny_config(priority="prop,env-state", dtype="bfloat16"))
     policy.update()
-    assert isinstance(policy._ema, EMAModel)
+    assert isinstance(policy.lifecycle.ema, EMAModel)

@@ -74,22 +74,22 @@ def float32_twin(path) -> FDPPolicy:
 def test_an_inference_load_samples_with_int8_linears_close_to_float32(checkpoints, method):
     policy = FDPPolicy.from_pretrained(checkpoints[method])
     reference = float32_twin(checkpoints[method])
-    assert policy._int8 is not None and reference._int8 is None
-    int8_types = {type(m).__name__ for m in policy._int8.modules.values()}
-    assert int8_types == {"Linear"} and all(type(m) is not nn.Linear for m in policy._int8.modules.values())
-    assert set(policy._int8.modules) == set(quantization.denoising_linears(policy, "base"))
-    assert not any("encoder" in name or "tokenizer" in name for name in policy._int8.modules)
+    assert policy.model.int8 is not None and reference.model.int8 is None
+    int8_types = {type(m).__name__ for m in policy.model.int8.modules.values()}
+    assert int8_types == {"Linear"} and all(type(m) is not nn.Linear for m in policy.model.int8.modules.values())
+    assert set(policy.model.int8.modules) == set(quantization.denoising_linears(policy.model, "base"))
+    assert not any("encoder" in name or "tokenizer" in name for name in policy.model.int8.modules)
     got, expected = chunk(policy), chunk(reference)
     difference = (got - expected).abs().max()
     print(f"{method}: max |int8 - float32| = {float(difference):.4f}")
     assert 0 < difference < INT8_CHUNK_MAX_ATOL  # int8 really ran, and stays close
-    assert all(type(module) is nn.Linear for module in quantization.denoising_linears(policy).values())  # restored
+    assert all(type(module) is nn.Linear for module in quantization.denoising_linears(policy.model).values())  # restored
 
 
 def fired_linears(policy: FDPPolicy) -> set[str]:
     """Which float32 Linears of the denoising networks run while ``policy`` samples a chunk."""
     fired, hooks = set(), []
-    for name, linear in quantization.denoising_linears(policy, "all").items():
+    for name, linear in quantization.denoising_linears(policy.model, "all").items():
         hooks.append(linear.register_forward_hook(lambda *_, name=name: fired.add(name)))
     try:
         chunk(policy)
@@ -107,14 +107,14 @@ def test_int8_keeps_the_residuals_in_float32_unless_its_scope_is_all(checkpoints
 
     policy = FDPPolicy.from_pretrained(checkpoints[method])
     assert policy.config.int8_scope == "base"
-    linears = quantization.denoising_linears(policy, "all")
+    linears = quantization.denoising_linears(policy.model, "all")
     residual = {name for name in linears if name.split(".")[0] in ("residual", "frozen_residuals")}
     assert residual and (method != "chained" or any(n.startswith("frozen_residuals.") for n in residual))
-    assert set(policy._int8.modules) == linears.keys() - residual
+    assert set(policy.model.int8.modules) == linears.keys() - residual
     assert fired_linears(policy) == residual  # the residual ran in float32, no base Linear did
     config = PreTrainedConfig.from_pretrained(checkpoints[method], cli_overrides=["--int8_scope=all"])
     everything = FDPPolicy.from_pretrained(checkpoints[method], config=config)
-    assert set(everything._int8.modules) == linears.keys() and fired_linears(everything) == set()
+    assert set(everything.model.int8.modules) == linears.keys() and fired_linears(everything) == set()
     assert not torch.equal(chunk(everything), chunk(policy))
 
 
@@ -137,16 +137,16 @@ def test_training_never_uses_int8(checkpoints):
     reference = float32_twin(path)
     stats = {"observation.state": {"mean": torch.zeros(5), "std": torch.ones(5)}}
     fine_tuned = FDPPolicy.from_pretrained(path, dataset_stats=stats, training_state=False)
-    assert fine_tuned._int8 is None
+    assert fine_tuned.model.int8 is None
     assert torch.equal(chunk(fine_tuned), chunk(reference))
-    assert FDPPolicy(tiny_config(inference_quantization="int8"))._int8 is None
+    assert FDPPolicy(tiny_config(inference_quantization="int8")).model.int8 is None
     loaded = FDPPolicy.from_pretrained(path)
     loaded.train()
     with torch.no_grad():  # train mode samples with the float32 weights too
-        obs = loaded._observations(observations())
-        trained_mode = loaded._sample(obs, initial_noise())
+        obs = loaded.prepare_observations(observations())
+        trained_mode = loaded.model.sample(obs, initial_noise())
         reference.train()
-        assert torch.equal(trained_mode, reference._sample(reference._observations(observations()), initial_noise()))
+        assert torch.equal(trained_mode, reference.model.sample(reference.prepare_observations(observations()), initial_noise()))
 
 
 def test_the_int8_copies_follow_the_float32_weights(checkpoints):
@@ -156,7 +156,7 @@ def test_the_int8_copies_follow_the_float32_weights(checkpoints):
     before = chunk(loaded)
     perturbed(other, seed=9)
     loaded.load_state_dict(other.state_dict())
-    other._int8 = quantization.Int8Inference(other)
+    other.model.int8 = quantization.Int8Inference(other.model)
     after = chunk(loaded)
     assert not torch.equal(after, before) and torch.equal(after, chunk(other))
 
@@ -167,10 +167,10 @@ def test_the_modules_are_restored_when_sampling_fails(checkpoints):
     def failing(*args, **kwargs):
         raise RuntimeError("boom")
 
-    policy._predicted_noise = failing
+    policy.model.noise = failing
     with pytest.raises(RuntimeError, match="boom"):
         chunk(policy)
-    assert all(type(module) is nn.Linear for module in quantization.denoising_linears(policy).values())
+    assert all(type(module) is nn.Linear for module in quantization.denoising_linears(policy.model).values())
 
 
 @pytest.mark.parametrize(

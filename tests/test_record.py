@@ -70,7 +70,7 @@ def test_record_until_a_number_of_successes(tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out = tmp_path / "door"
-    # Door's seeds 13 and 14 fail (benchmarks/experts_success.py): 12..16 needs 5 rollouts for 3 demos.
+    # Door's seeds 13 and 14 fail (benchmarks/experiments/experts_success.py): 12..16 needs 5 rollouts for 3 demos.
     assert main(["--env", "adroit", "--task", "door", "--successes", "3", "--seed", "12", "--output", str(out)]) == 0
     assert LeRobotDataset("local/door", root=out).num_episodes == 3
     assert "(3/5)" in capsys.readouterr().out

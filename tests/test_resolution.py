@@ -61,7 +61,7 @@ def residual_over_a_base(tmp_path: Path, height: int, width: int, **overrides) -
 def capture_residual_inputs(policy: FDPPolicy) -> list[dict[str, torch.Tensor]]:
     """The observations the residual's tokenizer receives, one dict per call."""
     seen = []
-    policy.residual.tokenizer.register_forward_pre_hook(lambda module, args: seen.append(dict(args[0])))
+    policy.model.residual.tokenizer.register_forward_pre_hook(lambda module, args: seen.append(dict(args[0])))
     return seen
 
 
@@ -97,13 +97,13 @@ def test_residual_parameters_do_not_depend_on_the_camera_resolution(tmp_path):
     small = residual_over_a_base(tmp_path, 96, 96)
     large = residual_over_a_base(tmp_path, 480, 640)
     count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
-    assert count(large.residual) == count(small.residual)
-    assert count(large.base) == count(small.base)
+    assert count(large.model.residual) == count(small.model.residual)
+    assert count(large.model.base) == count(small.model.base)
     for policy in (small, large):  # the whole-image patch of a 96x96 camera, as in the paper
-        assert tuple(policy.residual.tokenizer.embed["observation_images_front"].weight.shape) == (32, 3, 96, 96)
+        assert tuple(policy.model.residual.tokenizer.embed["observation_images_front"].weight.shape) == (32, 3, 96, 96)
     # Without the bound the same cameras would cost the residual a 480x640 patch each.
     native = residual_over_a_base(tmp_path, 480, 640, resize_shape=(480, 640))
-    assert count(native.residual) - count(small.residual) == 2 * 32 * 3 * (480 * 640 - 96 * 96)
+    assert count(native.model.residual) - count(small.model.residual) == 2 * 32 * 3 * (480 * 640 - 96 * 96)
 
 
 def test_training_and_select_action_see_the_same_resized_frame(tmp_path):
@@ -182,7 +182,7 @@ def test_crop_ratio_crops_the_resized_cameras():
     policy = FDPPolicy(config)
     assert config.crop_shape == (86, 86)  # int(96 * 0.9), LeRobot diffusion's rule
     seen = []
-    policy.base.encoder.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    policy.model.base.encoder.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
     preprocessor, _ = make_fdp_pre_post_processors(config, arm_stats())
     batch = {key: torch.rand(1, 2, 3, 480, 640) for key in CAMERAS}
     batch |= {"observation.state": torch.zeros(1, 2, STATE_DIM), "action": torch.zeros(1, 16, STATE_DIM)}

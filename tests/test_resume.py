@@ -43,7 +43,7 @@ def trained(policy: FDPPolicy, steps: int = 3) -> FDPPolicy:
 
 
 def trainable(policy: FDPPolicy) -> dict[str, torch.Tensor]:
-    return {name: p.detach().clone() for name, p in policy.named_parameters() if p.requires_grad}
+    return {name: p.detach().clone() for name, p in policy.model.named_parameters() if p.requires_grad}
 
 
 def test_the_training_state_round_trips_and_inference_loads_the_ema_weights_alone(tmp_path):
@@ -55,15 +55,15 @@ def test_the_training_state_round_trips_and_inference_loads_the_ema_weights_alon
     policy.save_pretrained(tmp_path / "ckpt")
 
     inference = FDPPolicy.from_pretrained(tmp_path / "ckpt")  # no training state: the EMA weights alone
-    assert inference._ema is None
-    assert all(torch.equal(ema[name], p) for name, p in inference.named_parameters() if p.requires_grad)
+    assert inference.lifecycle.ema is None
+    assert all(torch.equal(ema[name], p) for name, p in inference.model.named_parameters() if p.requires_grad)
 
     resumed = FDPPolicy.from_pretrained(tmp_path / "ckpt", training_state=True)
     assert not resumed.training and all(torch.equal(ema[n], p) for n, p in trainable(resumed).items())
     resumed.train()  # train mode: the raw weights, and the EMA continues from its saved step
     assert all(torch.equal(raw[n], p) for n, p in trainable(resumed).items())
-    assert resumed._ema.optimization_step == policy._ema.optimization_step == 2
-    assert (resumed._train_steps, resumed._draw_seed) == (policy._train_steps, policy._draw_seed)
+    assert resumed.lifecycle.ema.optimization_step == policy.lifecycle.ema.optimization_step == 2
+    assert (resumed.lifecycle.steps, resumed.lifecycle.draw_seed) == (policy.lifecycle.steps, policy.lifecycle.draw_seed)
     policy.train()
     trained(policy, steps=2)
     trained(resumed, steps=2)
@@ -76,7 +76,7 @@ def test_a_residual_saves_only_its_trainable_parameters(tmp_path):
     fdp = trained(FDPPolicy(tiny_config(priority="prop>vision", phase="residual", base_path=str(tmp_path / "base"))))
     fdp.save_pretrained(tmp_path / "fdp")
     saved = load_file(tmp_path / "fdp" / TRAINING_STATE_FILE)
-    names = {name for name, p in fdp.named_parameters() if p.requires_grad}
+    names = {name for name, p in fdp.model.named_parameters() if p.requires_grad}
     assert names and all(name.startswith("residual.") for name in names)
     assert set(saved) == {f"raw.{n}" for n in names} | {f"ema.{n}" for n in names}
 

@@ -14,9 +14,9 @@ import torch
 from conftest import TINY_FLAGS, write_dataset
 from safetensors.torch import load_file
 
-from benchmarks import episode_stats, evidence
-from benchmarks.report import markdown_table, panels, plot, summarise
-from benchmarks.runner import Budget, Runner, Task
+from benchmarks.experiments import episode_stats, evidence
+from benchmarks.harness.report import markdown_table, panels, plot, summarise
+from benchmarks.harness.runner import Budget, Runner, Task, root_lock
 
 # The working folder of the runner processes a test starts: where ``benchmarks`` imports from.
 REPOSITORY = Path(__file__).parents[1]
@@ -55,7 +55,7 @@ def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_m
     for row_ in rows:
         row_["priority"] = "" if row_["method"] == "dp_dit" else row_["priority"]
     (tmp_path / "results.json").write_text(json.dumps(rows))
-    command = [sys.executable, "-m", "benchmarks.report"]
+    command = [sys.executable, "-m", "benchmarks.harness.report"]
     subprocess.run([*command, str(tmp_path)], cwd=REPOSITORY, check=True, capture_output=True)
     table = (tmp_path / "results.md").read_text()
     assert "| door | 10 | FDP blockwise | prop>vision | none | 50.0 ± 10.0 | 40 / 60 | 2 |" in table
@@ -75,7 +75,7 @@ def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_m
 @pytest.mark.slow  # records, trains and evaluates through LeRobot's CLIs
 def test_the_evidence_command_records_trains_evaluates_and_prints_the_published_table(tmp_path):
     root = tmp_path / "evidence"
-    command = [sys.executable, "-m", "benchmarks.evidence", "--root", str(root), "--env", "metaworld",
+    command = [sys.executable, "-m", "benchmarks.experiments.evidence", "--root", str(root), "--env", "metaworld",
                "--task", "reach-v3", "--demos", "2", "--seeds", "0", "--methods", "dp_dit", "--steps", "2",
                "--dim", "32", "--layers", "1", "--heads", "2", "--batch-size", "4", "--episodes", "1",
                "--episode-length", "100"]
@@ -215,7 +215,7 @@ def test_a_runner_waits_for_a_run_another_runner_process_is_training_and_reuses_
     run, held = tmp_path / "seed0" / "base-prop_gt_env-state", tmp_path / "held"
     other_runner = f"""
 import pathlib, time
-from benchmarks.runner import Runner
+from benchmarks.harness.runner import Runner
 run = pathlib.Path({str(run)!r})
 with Runner(pathlib.Path({str(tmp_path)!r}), verbose=False)._hold(run):
     pathlib.Path({str(held)!r}).touch()
@@ -275,7 +275,7 @@ time.sleep(120)
 
 RUNNER_OF_THREE_STEPS = """
 import pathlib, sys
-from benchmarks.runner import Runner
+from benchmarks.harness.runner import Runner
 
 root = pathlib.Path(sys.argv[1])
 runner = Runner(root, verbose=False)
@@ -346,7 +346,7 @@ def test_evidence_root_lock_excludes_every_other_holder_until_released(tmp_path)
                 return False
             return True
 
-    with evidence.root_lock(tmp_path):
+    with root_lock(tmp_path):  # the lock evidence takes (benchmarks.harness.runner)
         assert not try_lock()
     assert try_lock()
 

@@ -38,7 +38,7 @@ def initial_noise(batch_size: int = 2, seed: int = 1) -> torch.Tensor:
 
 def with_sampler(policy: FDPPolicy, sampler: str, steps: int) -> FDPPolicy:
     policy.config.sampler, policy.config.num_inference_steps = sampler, steps
-    policy.sampler = make_sampler(sampler, policy.noise_scheduler, steps)
+    policy.model.sampler = make_sampler(sampler, policy.model.noise_scheduler, steps)
     return policy
 
 
@@ -71,19 +71,19 @@ def test_ddim_is_todays_scheduler(policies):
     for name in ("dp-dit", "blockwise"):
         policy = policies[name]
         assert policy.config.sampler == "ddim"
-        expected_scheduler = DDIMScheduler.from_config(policy.noise_scheduler.config)
+        expected_scheduler = DDIMScheduler.from_config(policy.model.noise_scheduler.config)
         expected_scheduler.set_timesteps(policy.config.num_inference_steps)
-        assert type(policy.sampler) is DDIMScheduler
-        assert dict(policy.sampler.config) == dict(expected_scheduler.config)
-        assert torch.equal(policy.sampler.timesteps, expected_scheduler.timesteps)
+        assert type(policy.model.sampler) is DDIMScheduler
+        assert dict(policy.model.sampler.config) == dict(expected_scheduler.config)
+        assert torch.equal(policy.model.sampler.timesteps, expected_scheduler.timesteps)
         with torch.no_grad():
-            obs = policy._observations(observations())
-            context = policy._context(obs)
+            obs = policy.prepare_observations(observations())
+            context = policy.model.encode(obs)
             x = initial_noise()
             for t in expected_scheduler.timesteps:  # the loop as it was, without per-chunk modulations
-                eps = policy._predicted_noise(x, torch.full((2,), int(t)), context)
+                eps = policy.model.noise(x, torch.full((2,), int(t)), context)
                 x = expected_scheduler.step(eps, t, x).prev_sample
-            got = policy._sample(obs, initial_noise())
+            got = policy.model.sample(obs, initial_noise())
         torch.testing.assert_close(got, x, rtol=0, atol=1e-5)
 
 
@@ -91,24 +91,24 @@ def test_the_ddim_chunk_matches_the_golden_chunk_of_the_previous_code(policies):
     """A chunk of the block-wise policy against the one the code before ``--policy.sampler`` sampled
     from the same weights and noise, with today's scheduler object and calls (``_sample`` as it was)."""
     policy = policies["blockwise"]
-    scheduler = DDIMScheduler.from_config(policy.noise_scheduler.config)
+    scheduler = DDIMScheduler.from_config(policy.model.noise_scheduler.config)
     scheduler.set_timesteps(policy.config.num_inference_steps)
     with torch.no_grad():
-        obs = policy._observations(observations())
-        context = policy._context(obs)
-        modulations = policy._step_modulations(context)
+        obs = policy.prepare_observations(observations())
+        context = policy.model.encode(obs)
+        modulations = policy.model.step_modulations(context)
         x = initial_noise()
         for t, step in zip(scheduler.timesteps, modulations, strict=True):
-            eps = policy._predicted_noise(x, torch.full((2,), int(t)), context, step).float()
+            eps = policy.model.noise(x, torch.full((2,), int(t)), context, step).float()
             x = scheduler.step(eps, t, x).prev_sample
-        assert torch.equal(policy._sample(obs, initial_noise()), x)
+        assert torch.equal(policy.model.sample(obs, initial_noise()), x)
 
 
 def gaussian_noise_prediction(policy: FDPPolicy, error: float = 0.0, mu: float = MU, sigma: float = SIGMA):
     """The exact noise prediction of a Gaussian target, x0 ~ N(mu, sigma^2) per dimension:
     ``E[eps | x_t] = sqrt(1 - a) (x_t - sqrt(a) mu) / (a sigma^2 + 1 - a)``, plus a smooth error of
     amplitude ``error`` (a trained network's is not exact)."""
-    alphas_cumprod = policy.noise_scheduler.alphas_cumprod
+    alphas_cumprod = policy.model.noise_scheduler.alphas_cumprod
 
     def predicted_noise(x, timesteps, context, modulations=None, residual_weight=None):
         a = alphas_cumprod[timesteps].view(-1, 1, 1)
@@ -121,11 +121,11 @@ def gaussian_noise_prediction(policy: FDPPolicy, error: float = 0.0, mu: float =
 def gaussian_chunks(sampler: str, steps: int, error: float = 0.0, mu: float = MU, sigma: float = SIGMA) -> torch.Tensor:
     """64 chunks sampled by ``_sample`` over the Gaussian target's noise prediction."""
     policy = FDPPolicy(tiny_config(priority="prop,env-state", sampler=sampler, num_inference_steps=steps)).eval()
-    policy._predicted_noise = gaussian_noise_prediction(policy, error, mu, sigma)
-    obs = policy._observations(observations(batch_size=64))
+    policy.model.noise = gaussian_noise_prediction(policy, error, mu, sigma)
+    obs = policy.prepare_observations(observations(batch_size=64))
     with torch.no_grad():
-        first = policy._sample(obs, initial_noise(64))
-        assert torch.equal(policy._sample(obs, initial_noise(64)), first)  # a multistep restarts each chunk
+        first = policy.model.sample(obs, initial_noise(64))
+        assert torch.equal(policy.model.sample(obs, initial_noise(64)), first)  # a multistep restarts each chunk
     return first
 
 
@@ -156,18 +156,18 @@ def test_every_sampler_clips_as_ddim_so_many_steps_reach_many_step_ddim(mu, sigm
     policy = with_sampler(FDPPolicy(tiny_config(priority="prop,env-state")).eval(), "ddim", 100)
     predicted_noise = gaussian_noise_prediction(policy, 0.01, mu, sigma)
     x, outside = initial_noise(64), []
-    for t in policy.sampler.timesteps:  # how often DDIM clips on its path
+    for t in policy.model.sampler.timesteps:  # how often DDIM clips on its path
         eps = predicted_noise(x, torch.full((64,), int(t)), None)
-        a = policy.sampler.alphas_cumprod[int(t)]
+        a = policy.model.sampler.alphas_cumprod[int(t)]
         outside.append(float((((x - (1 - a).sqrt() * eps) / a.sqrt()).abs() > 1).float().mean()))
-        x = policy.sampler.step(eps, t, x).prev_sample
+        x = policy.model.sampler.step(eps, t, x).prev_sample
     assert sum(outside) / len(outside) > 0.25  # of the estimates, over the steps
     reference = gaussian_chunks("ddim", 100, 0.01, mu, sigma)
     for sampler in MULTISTEP:
         distance = float((gaussian_chunks(sampler, 100, 0.01, mu, sigma) - reference).abs().max())
         assert distance < 0.05, (sampler, distance)
     # One first-order DPM-Solver++ step from the same sample and noise prediction is DDIM's step.
-    ddim, dpm = make_sampler("ddim", policy.noise_scheduler, 100), make_sampler("dpm_solver", policy.noise_scheduler, 100)
+    ddim, dpm = make_sampler("ddim", policy.model.noise_scheduler, 100), make_sampler("dpm_solver", policy.model.noise_scheduler, 100)
     dpm.register_to_config(solver_order=1)
     x = 3 * initial_noise(8)
     eps = predicted_noise(x, torch.full((8,), 99), None)
@@ -181,13 +181,13 @@ def test_every_method_samples_with_every_sampler(policies, method, sampler):
     the multistep samplers' steps follow ``sampler.timesteps`` (one network call each)."""
     policy = with_sampler(policies[method], sampler, 4)
     calls = []
-    handle = policy.base.register_forward_hook(lambda *_: calls.append(1))
+    handle = policy.model.base.register_forward_hook(lambda *_: calls.append(1))
     try:
         chunk = policy.predict_action_chunk(observations(), noise=initial_noise())
     finally:
         handle.remove()
     assert chunk.shape == (2, policy.config.n_action_steps, ACTION_DIM) and torch.isfinite(chunk).all()
-    assert len(calls) == 4 and len(policy.sampler.timesteps) == 4
+    assert len(calls) == 4 and len(policy.model.sampler.timesteps) == 4
     assert torch.equal(policy.predict_action_chunk(observations(), noise=initial_noise()), chunk)
     assert chunk.abs().max() <= 1.0 + 1e-5  # every sampler clips x0 to clip_sample_range
     with_sampler(policy, "ddim", 8)
@@ -224,11 +224,11 @@ def test_the_sampler_is_saved_with_the_checkpoint_and_overridable_at_load(tmp_pa
     saved = json.loads((tmp_path / "config.json").read_text())
     assert (saved["sampler"], saved["num_inference_steps"]) == ("unipc", 4)
     loaded = FDPPolicy.from_pretrained(tmp_path)
-    assert type(loaded.sampler) is UniPCChunkScheduler and len(loaded.sampler.timesteps) == 4
+    assert type(loaded.model.sampler) is UniPCChunkScheduler and len(loaded.model.sampler.timesteps) == 4
     config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--sampler=dpm_solver", "--num_inference_steps=2"])
     overridden = FDPPolicy.from_pretrained(tmp_path, config=config)
-    assert type(overridden.sampler) is DPMSolverChunkScheduler
-    assert overridden.sampler.timesteps.tolist() == [89, 0]
+    assert type(overridden.model.sampler) is DPMSolverChunkScheduler
+    assert overridden.model.sampler.timesteps.tolist() == [89, 0]
     with pytest.raises(Exception, match="FDPConfig"):  # draccus wraps the ValueError (logged: see below)
         PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--sampler=euler"])
 
@@ -294,5 +294,5 @@ def test_lerobot_eval_takes_the_sampler_and_int8_flags_over_a_saved_checkpoint(t
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
     assert "'sampler': 'unipc'" in output and "'num_inference_steps': 2" in output
-    assert "FDP: int8 inference (--policy.inference_quantization=int8)" in output
+    assert "FDP: int8 inference (--policy.inference_quantization=int8, --policy.int8_scope=base)" in output
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1

@@ -279,19 +279,19 @@ def test_int8_copies_are_never_rebuilt_off_the_cpu(checkpoints):
     --policy_device; the int8 copies, rebuilt from the moved weights at the next chunk, refuse instead.
     (No GPU here: the meta device stands for it; the GPU check runs the same on CUDA.)"""
     policy = FDPPolicy.from_pretrained(checkpoints["int8"])
-    assert policy._int8 is not None
-    with policy._int8.swapped(policy):  # on the CPU: built and swapped in
+    assert policy.model.int8 is not None
+    with policy.model.int8.swapped(policy.model):  # on the CPU: built and swapped in
         pass
     policy.to("meta")
     with (pytest.raises(RuntimeError, match=r"--policy.inference_quantization=int8 runs on a CPU only, but the "
                                             r"policy's weights are on meta .*--policy_device=meta"),
-          policy._int8.swapped(policy)):
+          policy.model.int8.swapped(policy.model)):
         pass
     from torch import nn
 
     from lerobot_fdp.policy import quantization
 
-    assert all(type(m) is nn.Linear for m in quantization.denoising_linears(policy).values())  # nothing swapped in
+    assert all(type(m) is nn.Linear for m in quantization.denoising_linears(policy.model).values())  # nothing swapped in
 
 
 # --- binding -----------------------------------------------------------------------------------------------
@@ -449,7 +449,7 @@ def test_the_command_binds_loopback_refuses_code_and_the_client_names_a_misfit(f
     ``lerobot-fdp-robot-client`` with a checkpoint whose cameras are not the robot's prints why and exits 2."""
     import grpc
 
-    from benchmarks.async_rate import client_command, env, start_client, wait_for
+    from benchmarks.harness.fr3_async import client_command, env, start_client, wait_for
 
     port, log = free_port(), tmp_path / "server.log"
     with open(log, "w") as out:  # `timeout`: the server ends by itself should this test not end it

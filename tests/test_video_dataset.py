@@ -272,7 +272,7 @@ def check_training_and_inference_see_the_same_frames(data: Path, checkpoint: Pat
     policy = FDPPolicy.from_pretrained(checkpoint)
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     seen = []
-    policy.residual.tokenizer.register_forward_pre_hook(lambda module, args: seen.append(dict(args[0])))
+    policy.model.residual.tokenizer.register_forward_pre_hook(lambda module, args: seen.append(dict(args[0])))
     meta = LeRobotDataset("local/arm", root=data).meta
     dataset = LeRobotDataset("local/arm", root=data, delta_timestamps=resolve_delta_timestamps(policy.config, meta),
                              video_backend="pyav", return_uint8=True)

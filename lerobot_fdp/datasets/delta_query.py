@@ -5,17 +5,16 @@ A policy with an action chunk and an observation history (``delta_timestamps``) 
 ``DatasetReader._query_hf_dataset`` reads them as ``hf_dataset[key][indices]``, and a ``datasets``
 ``Column`` formats whole rows, so the dataset's transform (``hf_transform_to_torch``) decodes every
 image column of every one of those rows and throws them away. On the E1 vision data (images stored in
-the parquet files, 2 observation steps, 16 actions) that is 21 PNG decodes per sample instead of 3, and
-about 85% of a training step (huggingface/lerobot#4392 reports the same).
+the parquet files, 2 observation steps, 16 actions) that is 21 PNG decodes per sample instead of 3
+(huggingface/lerobot#4392 reports the same; what it costs a training step: docs/training.md).
 
 :func:`install` replaces that one method. Each delta key is read from a one-column view of the same
 ``hf_dataset`` through the same transform, so every item is the one LeRobot builds, bit for bit
 (``tests/test_delta_query.py``), and image keys decode only the frames asked for. Nothing is formatted
-ahead of a query: a whole-column cache of the numeric keys once cost 38-91 s and ~840 MB of start-up in
-every process and DataLoader worker on 1M frames (three keys), where the view reads a sample's 20 rows in
-0.3-1.4 ms, no slower than LeRobot's own query (1.9-6.1 ms; two runs of ``benchmarks/delta_query_cache.py``
-on a shared 2-core machine). Installed for runs that train an FDP policy (when an ``FDPConfig`` is
-constructed, which ``lerobot-train`` does before it builds the dataset), never by ``import lerobot_fdp``
+ahead of a query: no whole-column cache, whose start-up cost in every process and DataLoader worker
+outweighed what it saved (measured in docs/lerobot-fixes.md, "No column cache"). Installed for runs
+that train an FDP policy (when an ``FDPConfig`` is constructed, which ``lerobot-train`` does before it
+builds the dataset), never by ``import lerobot_fdp``
 alone, and only where LeRobot's method is the one it was read from (0.6.1, and main at 0.6.2:
 :mod:`lerobot_fdp.lerobot_version`); set
 ``LEROBOT_FDP_LEROBOT_DELTA_QUERY=0`` to keep LeRobot's own method. ``docs/lerobot-fixes.md``.

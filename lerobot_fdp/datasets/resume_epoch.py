@@ -5,9 +5,8 @@
 ``(seed, epoch)``. The loader is then ``accelerator.prepare``-d, and accelerate's ``DataLoaderShard``
 calls ``set_epoch(self.iteration)`` at the start of every pass, its ``iteration`` counting from 0 in
 the new process. So a run resumed after its first epoch replays epoch 0's order from ``i`` instead of
-epoch ``e``'s, and every later epoch is the one ``e`` passes earlier (huggingface/lerobot#4692, open).
-Measured on E1's data: a DP-DiT resumed at step 10 of 20 (epoch 2) diverged from the uninterrupted run
-at its first resumed batch; ``tests/test_resume.py`` resumed inside epoch 0, where the two coincide.
+epoch ``e``'s, and every later epoch is the one ``e`` passes earlier (huggingface/lerobot#4692, open;
+a resume inside epoch 0 is unaffected, as the two coincide there; docs/training.md, "Resuming").
 
 :func:`install` makes ``load_state_dict`` remember the restored epoch and ``set_epoch`` count from it:
 ``set_epoch(k)`` after loading epoch ``e`` selects epoch ``e + k``. An uninterrupted run never loads a

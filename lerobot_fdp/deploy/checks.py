@@ -13,8 +13,8 @@ import json
 from pathlib import Path
 
 from lerobot_fdp.lerobot_version import TESTED_LEROBOT_VERSION, TESTED_LEROBOT_VERSIONS
+from lerobot_fdp.policy.checkpoint_files import CONFIG_NAME, find_checkpoint_file
 
-CONFIG_NAME = "config.json"  # what PreTrainedPolicy.save_pretrained writes next to the weights
 ASYNC_EXTRA_HINT = "pip install 'lerobot_policy_fdp[async]'"
 DEFAULT_HOST = "127.0.0.1"  # lerobot-fdp-policy-server's, without --host (LeRobot's own: "localhost")
 OBS_STATE, OBS_IMAGES, OBS_ENV_STATE, ACTION = (
@@ -52,12 +52,13 @@ def check_lerobot_version(program: str, installed: str | None = None) -> None:
 
 
 def checkpoint_config(pretrained_name_or_path: str) -> Path:
-    """The checkpoint's config.json: in the directory, else from the Hub repo of that name; ValueError
-    naming the checkpoint if it has none."""
+    """The checkpoint's config.json: in the directory itself (LeRobot's server loads that folder, so
+    unlike ``--policy.base_path`` neither a run folder nor ``checkpoints/last`` is looked into), else from
+    the Hub repo of that name; ValueError naming the checkpoint if it has none."""
     path = Path(pretrained_name_or_path).expanduser()
     if path.is_dir():
-        config = path / CONFIG_NAME
-        if not config.is_file():
+        config = find_checkpoint_file(path, CONFIG_NAME, nested=False)
+        if config is None:
             raise ValueError(f"checkpoint '{pretrained_name_or_path}' (--pretrained_name_or_path) has no {CONFIG_NAME}: "
                              "expected a policy directory as lerobot-train writes it (.../pretrained_model)")
         return config

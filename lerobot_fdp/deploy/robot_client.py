@@ -297,6 +297,7 @@ def main() -> None:
     except draccus.utils.ParsingError as e:  # name what was wrong, not only "Couldn't instantiate class ..."
         raise SystemExit(f"{PROGRAM}: {e.__cause__ or e}") from None
     status = run(cfg, client_class)
+    logger.info("robot client exits at %.3f, status %d", time.time(), status)
     # The robot is disconnected and the channel closed: exit now. Python's own teardown (torch, MuJoCo, gRPC)
     # takes 5 s on a loaded 2-core machine, longer than the bound this client keeps.
     logging.shutdown()

@@ -9,8 +9,9 @@ Observation (a dict, as ``lerobot-eval`` expects):
 ``render()`` returns one ``(render_size, render_size, 3) uint8`` frame of the video camera
 (``lerobot-eval``'s videos; ``render_camera``, by default the suite's). When that camera is one of the
 policy's cameras at the policy's image size, the video is the frame the policy was just given rather
-than a second render of it (in software a frame costs ~10-20 ms, most of an evaluation). A visual
-shift (``shift``, see ``lerobot_fdp.envs.shifts``) edits what the cameras see, never the simulation.
+than a second render of it (with software rendering a render is most of an evaluation's time:
+docs/evaluation.md). A visual shift (``shift``, see ``lerobot_fdp.envs.shifts``) edits what the cameras
+see, never the simulation.
 Episodes are truncated after ``max_episode_steps`` steps and end early on success unless
 ``terminate_on_success=False``; ``info["is_success"]`` comes every step.
 

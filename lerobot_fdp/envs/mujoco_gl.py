@@ -1,7 +1,8 @@
 """The MuJoCo OpenGL backend of the project's env types, chosen where they build MuJoCo.
 
 MuJoCo reads ``MUJOCO_GL`` once, when ``mujoco`` is first imported. Offscreen rendering of the policy
-cameras is ~15x faster with EGL on a headless Linux host (``lerobot_fdp.envs.rendering``), so the
+cameras (``lerobot_fdp.envs.rendering``) is much faster with EGL on a headless Linux host
+(docs/lerobot-fixes.md, "The MuJoCo renderer"), so the
 modules that build the project's envs call :func:`choose_mujoco_gl` before they import MuJoCo
 (``rendering``, ``FDPSimEnvConfig.create_envs``, ``lerobot-fdp-record``); ``import lerobot_fdp`` never
 does. A value the user set is kept. On Linux it is EGL where ``libEGL.so.1`` loads, else OSMesa (software

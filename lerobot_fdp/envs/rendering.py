@@ -1,8 +1,8 @@
 """Fast offscreen cameras for policy observations.
 
 ``FastCameraRenderer(model, height, width)`` renders ``(H, W, 3) uint8`` frames from named cameras with
-shadows, reflections, skybox, haze and multisampling off (about 4-8 ms a 96x96 frame on one CPU core
-with ``MUJOCO_GL=egl``, against ~110 ms with MuJoCo's defaults). A camera is either a camera of the
+shadows, reflections, skybox, haze and multisampling off (a fraction of the cost of MuJoCo's default
+rendering; timings in docs/evaluation.md). A camera is either a camera of the
 MJCF model (given by its name) or a free camera (``FreeCamera``: lookat, distance, azimuth, elevation),
 so new viewpoints never change the model. ``scene_hook(scene)`` runs between ``update_scene`` and
 ``render``; visual shifts use it to recolour geoms or add distractor geoms to the *scene* only.

@@ -9,9 +9,9 @@ Phases: ``reach`` above the ball, ``descend`` onto it (``S_grasp`` ~2 cm behind 
 2-3.5 cm below it: the palm presses the ball onto the table), ``close`` the fingers to a fixed power
 grasp with the palm held still, ``carry`` (lift, then move so that the *ball* tracks the target, using
 the measured ball-in-hand offset), ``hold`` at the target. A drop sends it back to ``reach``.
-Success (ball within 0.1 m of the target) ends the episode in the recorder. Remaining failures
-(~6%): the ball slowly slips out of the back of the hand on long carries and the regrasp runs out
-of time.
+Success (ball within 0.1 m of the target) ends the episode in the recorder. The remaining failures
+(their rate: BENCHMARKS.md, "Scripted experts"): the ball slowly slips out of the back of the hand on
+long carries and the regrasp runs out of time.
 
 Variety per episode: grasp offset, hover height, phase speeds, lift height, Gaussian action noise.
 """

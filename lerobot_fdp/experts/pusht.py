@@ -18,8 +18,8 @@ gravity and the block's inertia are read from the env at ``reset``:
 - Push: the agent is driven through the contact point by the step that removes the predicted error
   (``J = u . E / |u|^2``), capped at ``MAX_PUSH`` px a step, so it converges to within ~2 px and ~2 degrees.
 
-Measured (seeds 0-399, 300-step limit, LeRobot's criterion: coverage > 95%): 400/400 successes, 85 steps on
-average (at most 171); ``benchmarks.experts_success --env pusht``.
+Its success rate within LeRobot's 300 steps and criterion (coverage > 95%) is in docs/datasets-and-envs.md
+(``python -m benchmarks.experiments.experts_success --env pusht --task PushT-v0``).
 """
 
 from __future__ import annotations

@@ -33,46 +33,54 @@ from pathlib import Path
 
 import torch
 from huggingface_hub import snapshot_download
-from lerobot.configs import PreTrainedConfig, parser
+from lerobot.configs import NormalizationMode, PreTrainedConfig, parser
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
-from lerobot.utils.constants import (
-    ACTION,
-    CHECKPOINTS_DIR,
-    LAST_CHECKPOINT_LINK,
-    POLICY_PREPROCESSOR_DEFAULT_NAME,
-    PRETRAINED_MODEL_DIR,
-)
+from lerobot.utils.constants import ACTION, PRETRAINED_MODEL_DIR
 from safetensors.torch import load_file
 
+from lerobot_fdp.policy.checkpoint_files import (
+    CONFIG_NAME,
+    PREPROCESSOR_CONFIG,
+    WEIGHTS_NAME,
+    find_checkpoint_file,
+    last_checkpoint_folder,
+)
 from lerobot_fdp.policy.validation import best_checkpoint
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-PREPROCESSOR_CONFIG = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
-
-# The fields that define the frozen base network; a residual phase takes them from the base.
-BASE_DEFINED_FIELDS = (
-    "n_obs_steps",
-    "horizon",
-    "dim_model",
-    "n_layers",
-    "n_heads",
-    "mlp_ratio",
-    "dropout",
-    "final_layer_init",
-    "lowdim_hidden_dim",
-    "lowdim_embed_dim",
-    "resize_shape",
-    "crop_ratio",
-    "crop_shape",
-    "num_train_timesteps",
-    "beta_schedule",
-    "beta_start",
-    "beta_end",
-    "clip_sample",
-    "clip_sample_range",
-    "normalization_mapping",
-)
+# The defaults of the fields the frozen base defines (the paper's DiT-S, noise schedule and
+# normalisation). A field left unset (None) takes this value in the base and cfg phases, and the base
+# checkpoint's value in the residual phase; a value set explicitly must then agree with the base.
+# The one source: ``configuration_fdp`` imports it to fill an ``FDPConfig``'s unset fields.
+BASE_DEFAULTS = {
+    "n_obs_steps": 2,
+    "horizon": 16,
+    "dim_model": 384,
+    "n_layers": 12,
+    "n_heads": 6,
+    "mlp_ratio": 4.0,
+    "dropout": 0.0,
+    "final_layer_init": "gaussian",
+    "lowdim_hidden_dim": 256,
+    "lowdim_embed_dim": 64,
+    "resize_shape": (96, 96),
+    "crop_ratio": 1.0,
+    "num_train_timesteps": 100,
+    "beta_schedule": "squaredcos_cap_v2",
+    "beta_start": 0.0001,
+    "beta_end": 0.02,
+    "clip_sample": True,
+    "clip_sample_range": 1.0,
+    "normalization_mapping": {
+        "VISUAL": NormalizationMode.MEAN_STD,
+        "STATE": NormalizationMode.MIN_MAX,
+        "ENV": NormalizationMode.MIN_MAX,
+        "ACTION": NormalizationMode.MIN_MAX,
+    },
+}
+# The fields that define the frozen base network; a residual phase takes them from the base. Those of
+# BASE_DEFAULTS, and ``crop_shape``, whose None is no default to fill: no crop in the base and cfg
+# phases, the base's crop in the residual phase.
+BASE_DEFINED_FIELDS = (*BASE_DEFAULTS, "crop_shape")
 
 
 def last_checkpoint_of_run(path_or_repo: str) -> str | None:
@@ -80,11 +88,10 @@ def last_checkpoint_of_run(path_or_repo: str) -> str | None:
     (``run/checkpoints/last``, named by the numbered step it links to), or None when ``path_or_repo``
     is not a run folder (a checkpoint folder, a hub id). Logs the checkpoint taken."""
     path = Path(path_or_repo).expanduser()
-    last = path / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
-    if any((folder / CONFIG_NAME).is_file() for folder in (path, path / PRETRAINED_MODEL_DIR)):
-        return None  # a checkpoint folder itself
-    if not (last / PRETRAINED_MODEL_DIR / CONFIG_NAME).is_file():
-        return None
+    found = find_checkpoint_file(path, CONFIG_NAME)
+    if found is None or found.parent != last_checkpoint_folder(path):
+        return None  # a checkpoint folder itself, or no local folder
+    last = found.parent.parent  # run/checkpoints/last
     if last.is_symlink() and not Path(os.readlink(last)).is_absolute():  # LeRobot links `last` to a step
         last = last.parent / os.readlink(last)
     chosen = last / PRETRAINED_MODEL_DIR
@@ -103,10 +110,9 @@ def resolve_checkpoint_dir(path_or_repo: str, marker: str = CONFIG_NAME) -> Path
     (downloaded to the cache)."""
     path = Path(path_or_repo).expanduser()
     if path.is_dir():
-        last_of_run = path / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK / PRETRAINED_MODEL_DIR
-        for candidate in (path, path / PRETRAINED_MODEL_DIR, last_of_run):
-            if (candidate / marker).is_file():
-                return candidate
+        found = find_checkpoint_file(path, marker)
+        if found is not None:
+            return found.parent
         raise FileNotFoundError(
             f"--policy.base_path='{path_or_repo}' holds no {marker} (looked in it, in its pretrained_model/ and, "
             f"as a lerobot-train run folder, in its checkpoints/last/pretrained_model/)."
@@ -230,21 +236,22 @@ class BaseCheckpoint:
             )
 
     def load_weights_into(self, policy: torch.nn.Module) -> None:
-        """The checkpoint's weights into ``policy``: a base's into ``policy.base``; an adapted
+        """The checkpoint's weights into ``policy``: a base's into ``policy.model.base``; an adapted
         residual checkpoint's into the whole policy; lower levels' into the base and the frozen
         residual levels (the checkpoint's trained residual becomes the top frozen one), leaving the
         new level as initialised."""
         state = load_file(self.directory / WEIGHTS_NAME)
         role = self.role_in(policy.config)
+        model = policy.model  # its networks; the policy's own keys are the checkpoint's (base., residual.)
         new_level = ()
         if role == "adapted":
             target = policy
         elif role == "base":
-            target, state = policy.base, {k.removeprefix("base."): v for k, v in state.items() if k.startswith("base.")}
+            target, state = model.base, {k.removeprefix("base."): v for k, v in state.items() if k.startswith("base.")}
         else:
-            target, top = policy, f"frozen_residuals.{len(policy.frozen_residuals) - 1}."
+            target, top = policy, f"frozen_residuals.{len(model.frozen_residuals) - 1}."
             state = {top + k.removeprefix("residual.") if k.startswith("residual.") else k: v for k, v in state.items()}
-            new_level = tuple(f"residual.{name}" for name in policy.residual.state_dict())
+            new_level = tuple(f"residual.{name}" for name in model.residual.state_dict())
         if role != "adapted":  # what this run's cameras show in training is recorded afresh (ConstantFrames)
             state = {k: v for k, v in state.items() if not k.startswith(CONSTANT_FRAMES)}
         missing, unexpected = target.load_state_dict(state, strict=False)

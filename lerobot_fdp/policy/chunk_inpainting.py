@@ -29,6 +29,8 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from torch import Tensor
 
+from lerobot_fdp.policy.samplers import implied_eps, predicted_x0
+
 
 @dataclass
 class ChunkPrefix:
@@ -41,10 +43,9 @@ class ChunkPrefix:
     def guide(self, eps: Tensor, x: Tensor, alpha_cumprod: Tensor) -> Tensor:
         """The noise prediction whose implied clean chunk is pulled towards the target.
         eps, x: (B, H, A); alpha_cumprod: the step's scalar cumulative alpha."""
-        sqrt_alpha, sqrt_one_minus = alpha_cumprod.sqrt(), (1 - alpha_cumprod).sqrt()
-        x0 = (x - sqrt_one_minus * eps) / sqrt_alpha  # (B, H, A)
+        x0 = predicted_x0(eps, x, alpha_cumprod)  # (B, H, A)
         x0 = x0 + self.weights * (self.target - x0)
-        return (x - sqrt_alpha * x0) / sqrt_one_minus  # (B, H, A)
+        return implied_eps(x0, x, alpha_cumprod)  # (B, H, A)
 
 
 def chunk_prefix(

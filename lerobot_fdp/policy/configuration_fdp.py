@@ -16,10 +16,11 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_fdp.datasets import install_lerobot_fixes
 from lerobot_fdp.policy import base_checkpoint, quantization
+from lerobot_fdp.policy.base_checkpoint import BASE_DEFAULTS
 from lerobot_fdp.policy.input_health import CONSTANT_CHECKS
 from lerobot_fdp.policy.priority import ModalityPriority, parse_priority, split_priority
 from lerobot_fdp.policy.quantization import INT8_SCOPES, QUANTIZATIONS
-from lerobot_fdp.policy.samplers import SAMPLERS
+from lerobot_fdp.policy.samplers import SAMPLERS, check_num_inference_steps
 
 logger = logging.getLogger(__name__)
 
@@ -31,35 +32,9 @@ BASE_SELECTIONS = ("last", "validation")
 DTYPES = ("float32", "bfloat16", "float16")
 ON_DEPRIORITIZED_FAILURE = ("base", "error", "ignore")
 
-# The defaults of the fields the frozen base defines (the paper's DiT-S, noise schedule and
-# normalisation). A field left unset (None) takes this value in the base and cfg phases, and the base
-# checkpoint's value in the residual phase; a value set explicitly must then agree with the base.
-BASE_DEFAULTS = {
-    "n_obs_steps": 2,
-    "horizon": 16,
-    "dim_model": 384,
-    "n_layers": 12,
-    "n_heads": 6,
-    "mlp_ratio": 4.0,
-    "dropout": 0.0,
-    "final_layer_init": "gaussian",
-    "lowdim_hidden_dim": 256,
-    "lowdim_embed_dim": 64,
-    "resize_shape": (96, 96),
-    "crop_ratio": 1.0,
-    "num_train_timesteps": 100,
-    "beta_schedule": "squaredcos_cap_v2",
-    "beta_start": 0.0001,
-    "beta_end": 0.02,
-    "clip_sample": True,
-    "clip_sample_range": 1.0,
-    "normalization_mapping": {
-        "VISUAL": NormalizationMode.MEAN_STD,
-        "STATE": NormalizationMode.MIN_MAX,
-        "ENV": NormalizationMode.MIN_MAX,
-        "ACTION": NormalizationMode.MIN_MAX,
-    },
-}
+# BASE_DEFAULTS (imported above from base_checkpoint, its one source): the defaults of the fields the
+# frozen base defines. A field left unset (None) takes its default in the base and cfg phases, and the
+# base checkpoint's value in the residual phase; a value set explicitly must then agree with the base.
 # Base-defined fields added after lerobot-fdp 0.1.0. A saved residual-phase config that predates them
 # (it has no base_path to take them from) gets these, which leave a camera of at most 96x96 as 0.1.0
 # read it: unresized and uncropped.
@@ -210,8 +185,7 @@ class FDPConfig(PreTrainedConfig):
             check. For a real camera (sensor noise: no two frames are identical) 30 is 3 s at 10 Hz.
             Off by default because simulators render identical frames whenever nothing in view moves,
             and LeRobot's vector envs replay a finished episode's last frame until the whole batch
-            ends: on push-v3 that made 54% of the default-scene chunks of a 50-episode
-            ``lerobot-eval`` "frozen" (BENCHMARKS.md, the blackout table).
+            ends, so in simulation it flags healthy cameras (how many chunks: docs/evaluation.md).
         constant_input_check: When a de-prioritised camera's frame that is one value per channel over
             all its pixels counts as failed: ``unseen`` [default] unless the policy was trained on
             constant frames of those values (a uniform backdrop, a dark scene, a tactile pad with no
@@ -398,13 +372,7 @@ class FDPConfig(PreTrainedConfig):
         _check_choice("sampler", self.sampler, SAMPLERS)
         _check_choice("inference_quantization", self.inference_quantization, QUANTIZATIONS)
         _check_choice("int8_scope", self.int8_scope, INT8_SCOPES)
-        if isinstance(self.num_inference_steps, bool) or not isinstance(self.num_inference_steps, numbers.Integral) or (
-            self.num_inference_steps < 1
-        ):
-            raise ValueError(
-                f"--policy.num_inference_steps={self.num_inference_steps} must be an integer >= 1 "
-                "(and at most num_train_timesteps)."
-            )
+        check_num_inference_steps(self.num_inference_steps)  # the upper bound: check_architecture
         if self.inference_quantization == "int8":
             quantization.check_int8_settings(self.device, self.dtype, self.compile_model)
 
@@ -428,11 +396,7 @@ class FDPConfig(PreTrainedConfig):
             self.check_architecture()
 
     def check_architecture(self) -> None:
-        if self.num_inference_steps > self.num_train_timesteps:
-            raise ValueError(
-                f"--policy.num_inference_steps={self.num_inference_steps} must be at most num_train_timesteps="
-                f"{self.num_train_timesteps}: a sampler takes at most one step per training timestep."
-            )
+        check_num_inference_steps(self.num_inference_steps, self.num_train_timesteps)
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 f"--policy.n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "

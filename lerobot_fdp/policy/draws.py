@@ -13,9 +13,9 @@ evaluation round, so checkpoints are compared on identical noise, timesteps and 
 
 The per-sample draws are vectorised over the batch: a counter-based generator (SplitMix64's
 finaliser over a key hashed from the integers above and a counter; Steele, Lea & Flood 2014),
-computed with numpy's wrapping ``uint64`` arithmetic on the CPU, normals by Box-Muller. A step at
-batch 256 costs well under a millisecond (``benchmarks/draws_speed.py``), against ~20 ms for one
-seeded ``torch.Generator`` per sample.
+computed with numpy's wrapping ``uint64`` arithmetic on the CPU, normals by Box-Muller: one
+vectorised pass per batch instead of one seeded ``torch.Generator`` per sample (what that saves:
+docs/training.md).
 """
 
 from __future__ import annotations

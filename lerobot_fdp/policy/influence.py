@@ -36,32 +36,29 @@ def normalised_mean(stats: dict[str, Tensor], mode: NormalizationMode) -> Tensor
 
 @torch.no_grad()
 def chunk_influence(policy, observations: dict[str, Tensor], noise: Tensor, means: dict[str, Tensor]) -> dict:
-    """Diagnostics of one chunk for a batch of one. ``observations``: ``policy._observations`` of the
-    window; ``noise`` (1, H, A) the chunk's initial noise; ``means``: {de-prioritised key: its
+    """Diagnostics of one chunk for a batch of one. ``observations``: ``policy.prepare_observations`` of
+    the window; ``noise`` (1, H, A) the chunk's initial noise; ``means``: {de-prioritised key: its
     normalised dataset mean, broadcastable to one frame}."""
-    config = policy.config
+    config, model = policy.config, policy.model
     start, stop = config.n_obs_steps - 1, config.n_obs_steps - 1 + config.n_action_steps
-    observations = dict(observations)
-    weight = policy._residual_weight(observations, record=False)  # residual_scale, a fallback: as acted
-    context = policy._context(observations)
+    weight, observations = policy.residual_weight(observations)  # residual_scale, a fallback: as acted
+    context = model.encode(observations)
     x, base_norms, residual_norms = noise.clone(), [], []
-    for t in policy.sampler.timesteps:
+    for t in model.sampler.timesteps:
         timesteps = torch.full((x.shape[0],), int(t), dtype=torch.long, device=x.device)
-        eps = policy._predicted_noise(x, timesteps, context, residual_weight=weight).float()  # (1, H, A)
-        if config.phase == "base":
-            eps_base = eps
-        else:  # the base on the prioritised inputs alone (cfg: the prioritised-only condition)
-            eps_base = policy.base(x, timesteps, context[1] if config.phase == "cfg" else context[0]).float()
+        eps = model.noise(x, timesteps, context, residual_weight=weight).float()  # (1, H, A)
+        # the base on the prioritised inputs alone (a base: eps itself; cfg: the prioritised-only condition)
+        eps_base = model.prioritised_noise(x, timesteps, context).float()
         base_norms.append(float(eps_base.norm()))
         residual_norms.append(float((eps - eps_base).norm()))
-        x = policy.sampler.step(eps, t, x).prev_sample
+        x = model.sampler.step(eps, t, x).prev_sample
     # The chunk as the policy samples it (its batched per-chunk modulations), for a like-for-like ablation.
-    actions = policy._sample(observations, noise.clone(), residual_weight=weight)[:, start:stop]
+    actions = model.sample(observations, noise.clone(), residual_weight=weight)[:, start:stop]
     ablation = {}
     for key, mean in means.items():
         ablated = dict(observations)
         ablated[key] = mean.to(observations[key]).expand_as(observations[key])
-        changed = policy._sample(ablated, noise.clone(), residual_weight=weight)[:, start:stop]
+        changed = model.sample(ablated, noise.clone(), residual_weight=weight)[:, start:stop]
         ablation[key] = float((changed - actions).norm(dim=-1).mean())
     return {
         "eps_base": sum(base_norms) / len(base_norms),

@@ -1,70 +1,59 @@
 """FDPPolicy: Factorized Diffusion Policies as a LeRobot ``PreTrainedPolicy``.
 
-Shapes: ``B`` batch, ``T = n_obs_steps``, ``H = horizon``, ``A`` action dim.
+LeRobot's adapter over ``FDPModel`` (``fdp_model.py``: the networks, their composition, sampling and
+the loss), as LeRobot's ``DiffusionPolicy`` is over ``DiffusionModel``: the observation and action
+queues, the inputs' checks and the fallback to the levels below a failed input (``input_health``),
+real-time chunking's prefix, and LeRobot's files (save, load, hub). The training run's own state, the
+EMA, the step and the draw seed, is ``lifecycle`` (``training_lifecycle.py``).
 
-Training state beyond LeRobot's (``fdp_training_state.safetensors`` next to ``model.safetensors``,
-which holds the EMA weights for inference): the trained (raw) weights and the EMA shadow of the
-trainable parameters, the EMA's step, the count of training steps and the seed of the training
-draws. ``lerobot-train --resume=true`` restores it, so a resumed run continues exactly. Training
-draws (noise, timestep, CFG drop; the image crop) are keyed by ``(seed, step, frame index)``, not
-drawn from the global RNG (``draws.py``), so they do not depend on how many processes share a batch
-or on the draws LeRobot's data loader makes when a run resumes.
+Shapes: ``B`` batch, ``T = n_obs_steps``, ``H = horizon``, ``A`` action dim.
 """
 
 import logging
 from collections import deque
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Self
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 import torchvision.transforms.v2 as transforms
-from diffusers import DDPMScheduler
-from diffusers.training_utils import EMAModel
 from lerobot.configs import parser
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
-from safetensors import safe_open
-from safetensors.torch import load_file, save_file
-from torch import Tensor, nn
+from torch import Tensor
 
-from lerobot_fdp.nn.blockwise_residual import BlockwiseResidual
-from lerobot_fdp.nn.conditional_dit import ConditionalDiT
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
-from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix, chunk_prefix
+from lerobot_fdp.policy.chunk_inpainting import chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.draws import crop_generator, frame_keys, training_draws, validation_draws
+from lerobot_fdp.policy.fdp_model import FDPModel
 from lerobot_fdp.policy.input_health import ConstantFrames, InputMonitor
 from lerobot_fdp.policy.lerobot_api import check_train_flags, save_lerobot_weights, whole_state, writes_files
 from lerobot_fdp.policy.model_card import build_model_card
-from lerobot_fdp.policy.process_group import hold_default_process_group
 from lerobot_fdp.policy.quantization import Int8Inference
-from lerobot_fdp.policy.samplers import make_sampler
-from lerobot_fdp.policy.validation import ValidationLoss, check_validation_schedule, write_validation
+from lerobot_fdp.policy.training_lifecycle import TRAINING_STATE_FILE, TrainingLifecycle
+from lerobot_fdp.policy.validation import check_validation_schedule, write_validation
 
-TRAINING_STATE_FILE = "fdp_training_state.safetensors"
-TRAINING_STATE_FORMAT = "1"
+# The checkpoint keeps the networks at its top level (``base.``, ``frozen_residuals.``, ``residual.``),
+# as every FDP checkpoint has since the first: the policy's state dict drops the ``model.`` of its
+# ``FDPModel`` and loading adds it back (``_checkpoint_keys``).
+MODEL_PREFIX = "model."
+NETWORKS = ("base.", "frozen_residuals.", "residual.")
 
 
 class FDPPolicy(PreTrainedPolicy):
     """Base DiT ``eps_theta(x_t, y^{1:k}, t)`` plus, in the residual phase, a residual
-    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled on their sum (DDIM by default,
-    ``--policy.sampler``).
-
-    With a chained priority (``a>b>c``) the residual phase holds one residual per group after the
-    first: ``frozen_residuals`` (levels 1 .. n-2, each on the groups up to its own, trained by
-    earlier runs) and ``residual``, the level this run trains on every group; the prediction is the
-    base's plus every level's (block-wise: every level's block outputs added to the base's blocks)."""
+    ``eps_phi(x_t, y^{1:M}, t)`` trained over the frozen base; sampled on their composition (DDIM by
+    default, ``--policy.sampler``). With a chained priority (``a>b>c``) one residual level per group
+    after the first, the lower ones frozen (``FDPModel``)."""
 
     config_class = FDPConfig
     name = "fdp"
 
     def __init__(self, config: FDPConfig, **kwargs):
-        """``kwargs``: what ``make_policy`` passes (``dataset_stats``, ``dataset_meta``); only read
-        to refuse ``lerobot-train --policy.path=<residual checkpoint>`` (see
-        ``base_checkpoint.refuse_generic_fine_tuning``)."""
+        """``kwargs``: what ``make_policy`` passes (``dataset_stats``, ``dataset_meta``); read only to
+        refuse a lerobot-train run's bad flags before its first step."""
         refuse_generic_fine_tuning(config, kwargs.get("dataset_stats"))
         if kwargs.get("dataset_stats") is not None:  # a lerobot-train run: refuse before its first step
             check_validation_schedule(*_train_schedule())
@@ -72,103 +61,48 @@ class FDPPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self._ema: EMAModel | None = None
-        self._ema_active = False
-        self._validation = ValidationLoss()
-        self._compiled_denoiser = None
-        self._train_steps = 0  # training-mode forward calls: the step that keys the training draws
-        # The seed of the training draws: the process's torch seed (lerobot-train's --seed, the same on
-        # every process), read without consuming the global RNG.
-        self._draw_seed = torch.initial_seed()
+        self.model = FDPModel(config)
+        self.register_state_dict_post_hook(_checkpoint_keys)  # the checkpoint's keys (see NETWORKS)
+        self.register_load_state_dict_pre_hook(_model_keys)
+        self.register_load_state_dict_post_hook(_reported_keys)
+        self.lifecycle = TrainingLifecycle(
+            lambda: [(name, p) for name, p in self.model.named_parameters() if p.requires_grad],
+            config.use_ema, config.ema_decay, config.ema_power,
+        )
         self._saving_for_hub = False
-
-        priority = self._priority = config.resolved_priority
-        features = config.input_features
-        action_dim = config.action_feature.shape[0]
         self.input_keys = config.used_keys
-        self.deprioritized_keys = priority.deprioritized  # parsed once, not per step
+        self._priority = config.resolved_priority  # parsed once, not per chunk
+        self.deprioritized_keys = self._priority.deprioritized
         # Failed de-prioritised inputs at inference (on_deprioritized_failure); a base reads none.
-        self._monitor = InputMonitor(
-            self.deprioritized_keys if config.phase != "base" else (),
+        composition = self.model.composition
+        self.monitor = InputMonitor(
+            self.deprioritized_keys if composition.reads_deprioritized else (),
             config.image_features,
             config.frozen_input_steps,
             fallback="the levels below the failed input's group" if config.n_residual_levels > 1 else "the base alone",
             constant_check=config.constant_input_check,
         )
         # What the de-prioritised cameras showed in training: a constant frame like those is not a failure.
-        self.constant_frames = ConstantFrames(
-            {key: self._input_shape(key) for key in self._monitor.image_keys}
-        )
-        self._monitor.constant_frames = self.constant_frames
-        self.base = ConditionalDiT(
-            {key: features[key] for key in config.base_keys},
-            action_dim,
-            config,
-            droppable=priority.deprioritized if config.phase == "cfg" else (),
-        )
-        # Residual levels 1 .. n-1 of an n-group priority: the last is trained, the others are frozen.
-        levels = [{key: features[key] for key in keys} for keys in priority.levels[1 : config.n_residual_levels + 1]]
-        self.frozen_residuals = nn.ModuleList(self._make_residual(level, action_dim) for level in levels[:-1])
-        self.residual = self._make_residual(levels[-1], action_dim) if levels else None
-        # The checkpoint the base's weights were loaded from (None: a base, or a saved residual checkpoint,
-        # whose weights hold the base; its config records the source).
-        self.base_source: str | None = None
-        if config.phase == "residual":
-            if config.base_path is not None:  # else a saved residual checkpoint: the base is in its weights
-                self.base_source = load_base(self)
-            for frozen in (self.base, self.frozen_residuals):
-                frozen.requires_grad_(False)
-                frozen.eval()
-
-        self.noise_scheduler = DDPMScheduler(
-            num_train_timesteps=config.num_train_timesteps,
-            beta_start=config.beta_start,
-            beta_end=config.beta_end,
-            beta_schedule=config.beta_schedule,
-            clip_sample=config.clip_sample,
-            clip_sample_range=config.clip_sample_range,
-            prediction_type="epsilon",
-        )
-        # The chunk's sampler (--policy.sampler; ddim: DDIMScheduler.from_config(...).set_timesteps(steps)).
-        self.sampler = make_sampler(config.sampler, self.noise_scheduler, config.num_inference_steps)
-        self._int8: Int8Inference | None = None  # int8 copies for inference, set by from_pretrained
+        self.constant_frames = ConstantFrames({key: self._input_shape(key) for key in self.monitor.image_keys})
+        self.monitor.constant_frames = self.constant_frames
+        # The checkpoint the base's weights were loaded from (None: a base, or a saved residual
+        # checkpoint, whose weights hold the base; its config records the source).
+        self.base_source: str | None = load_base(self) if config.base_path is not None else None
+        self.model.freeze()
         if config.crop_shape is not None:
             self._train_crop = transforms.RandomCrop(config.crop_shape)
             self._eval_crop = transforms.CenterCrop(config.crop_shape)
         self.reset()
 
-    # --- construction -----------------------------------------------------------------------
-
-    def _make_residual(self, features, action_dim: int):
-        config = self.config
-        if config.composition == "blockwise":
-            return BlockwiseResidual(
-                features,
-                n_obs_steps=config.n_obs_steps,
-                horizon=config.horizon,
-                action_dim=action_dim,
-                dim=config.dim_model,
-                n_layers=config.n_layers,
-                n_heads=config.n_heads,
-                mlp_ratio=config.mlp_ratio,
-                dropout=config.dropout,
-                zero_layer=config.zero_layer,
-                image_shape=config.crop_shape,
-            )
-        # "output" starts at zero so that the composition starts as the base; "poco" is an
-        # ordinary full-conditional DiT trained on its own.
-        final_init = "zero" if config.composition == "output" else config.final_layer_init
-        return ConditionalDiT(features, action_dim, config, final_layer_init=final_init)
-
     # --- LeRobot policy API -----------------------------------------------------------------
 
     def get_optim_params(self) -> list[torch.nn.Parameter]:
-        return self._trainable_parameters()
+        return self.lifecycle.parameters
 
     def reset(self) -> None:
         """Clear the observation and action queues; call on ``env.reset()``. Logs the finished
         episode's fallbacks to the base, if any."""
-        self._monitor.reset()
+        self.monitor.reset()
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.input_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
@@ -183,35 +117,26 @@ class FDPPolicy(PreTrainedPolicy):
         keys = frame_keys(batch)
         if keys is not None and len(keys) != actions.shape[0]:
             keys = None
+        lifecycle, steps = self.lifecycle, self.config.num_train_timesteps
         uniforms = None
         if self.training:
-            hold_default_process_group()  # so that a multi-process run ends (see process_group.py)
-            crops = None if keys is None else crop_generator(self._draw_seed, self._train_steps)
-            observations = self._observations(batch, crop_generator=crops)
+            crops = None if keys is None else crop_generator(lifecycle.draw_seed, lifecycle.steps)
+            observations = self.prepare_observations(batch, crop_generator=crops)
             _check_finite({ACTION: actions})
             self.constant_frames.record(observations)
             if keys is None:
                 noise = torch.randn_like(actions)
-                timesteps = torch.randint(
-                    0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device
-                )
+                timesteps = torch.randint(0, steps, (actions.shape[0],), device=actions.device)
             else:
-                noise, timesteps, uniforms = training_draws(
-                    actions, self.config.num_train_timesteps, self._draw_seed, self._train_steps, keys
-                )
-            self._train_steps += 1
+                noise, timesteps, uniforms = training_draws(actions, steps, lifecycle.draw_seed, lifecycle.steps, keys)
+            lifecycle.steps += 1
         else:  # lerobot-train's held-out evaluation (--dataset.eval_split): the same draws every round
-            observations = self._observations(batch)
+            observations = self.prepare_observations(batch)
             _check_finite({ACTION: actions})
-            noise, timesteps, uniforms = validation_draws(
-                actions, self.config.num_train_timesteps, keys, batch_index=self._validation.batches
-            )
-        noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
-        with self._autocast():
-            predicted = self._training_noise(noisy_actions, timesteps, observations, uniforms)
-        loss = F.mse_loss(predicted.float(), noise, reduction="none").mean(dim=(1, 2))
+            noise, timesteps, uniforms = validation_draws(actions, steps, keys, batch_index=lifecycle.validation.batches)
+        loss = self.model.loss(actions, observations, noise, timesteps, uniforms)  # (B,)
         if not self.training:
-            self._validation.add(loss, keys)
+            lifecycle.validation.add(loss, keys)
         return (loss.mean() if reduction == "mean" else loss), None
 
     @torch.no_grad()
@@ -232,8 +157,8 @@ class FDPPolicy(PreTrainedPolicy):
         one, its first ``inference_delay`` actions equal to it (``chunk_inpainting``).
         """
         self._require_inputs(batch)
-        self._monitor.observe(_latest_frame(batch, self.config.input_features))
-        observations = self._observations(batch, inference=True)
+        self.monitor.observe(_latest_frame(batch, self.config.input_features))
+        observations = self.prepare_observations(batch, inference=True)
         prefix = chunk_prefix(
             prev_chunk_left_over,
             inference_delay,
@@ -250,61 +175,6 @@ class FDPPolicy(PreTrainedPolicy):
         """``lerobot-rollout --inference.type=rtc`` is supported (``predict_action_chunk``)."""
         return True
 
-    def _residual_weight(self, observations: dict[str, Tensor | None], record: bool = True) -> Tensor | None:
-        """Each residual level's weight per sample for one chunk, (B, L) (cfg: the guidance term's,
-        L = 1): ``residual_scale``, and 0 where a de-prioritised input that the level reads failed
-        and ``on_deprioritized_failure=base`` (a chain keeps the levels below the failed input's
-        group); None for the plain composition (scale 1, nothing failed) and for a base. Failed
-        inputs are replaced by zeros (in place, in ``observations``) so that the encoders stay
-        finite. ``record``: count the chunk and log its failures (not for a diagnostic re-run)."""
-        config = self.config
-        if config.phase == "base":
-            return None
-        batch = _batch_size(observations)
-        device = next(x for x in observations.values() if x is not None).device
-        failures = self._monitor.check(observations, batch, device)
-        if failures.reasons and config.on_deprioritized_failure == "error":
-            key, reason = failures.first()
-            raise ValueError(
-                f"De-prioritised input '{key}' failed ({reason}) with --policy.on_deprioritized_failure=error; "
-                "'base' acts on the FDP base alone instead."
-            )
-        fall_back = config.on_deprioritized_failure == "base"
-        if record:
-            self._monitor.record(failures, fell_back=fall_back)
-        if not (fall_back and failures.reasons) and config.residual_scale == 1.0:
-            return None
-        levels = max(config.n_residual_levels, 1)
-        weight = torch.full((batch, levels), float(config.residual_scale), device=device)
-        if fall_back and failures.reasons:
-            priority = self._priority
-            for key, failed in failures.samples.items():  # level j reads groups 0 .. j
-                reads = torch.arange(1, levels + 1, device=device) >= priority.group_of(key)  # (L,)
-                weight = weight.masked_fill(failed[:, None] & reads[None, :], 0.0)
-            for key, failed in failures.samples.items():  # each key zeroed in its own failed samples only
-                x = observations[key]
-                if x is None:
-                    shape = (batch, config.n_obs_steps, *self._input_shape(key))
-                    observations[key] = torch.zeros(shape, device=device)
-                else:
-                    mask = failed.view(-1, *[1] * (x.ndim - 1))
-                    observations[key] = torch.where(mask, torch.zeros_like(x), x)
-        return weight
-
-    def _input_shape(self, key: str) -> tuple[int, ...]:
-        """The shape of one observation of ``key`` as the networks read it (images cropped)."""
-        shape = tuple(self.config.input_features[key].shape)
-        if key in self.config.image_features and self.config.crop_shape is not None:
-            shape = (shape[0], *self.config.crop_shape)
-        return shape
-
-    def _chunk(self, observations: dict[str, Tensor], noise: Tensor | None, prefix: ChunkPrefix | None = None):
-        """The executed slice of a sampled chunk: (B, n_action_steps, A)."""
-        residual_weight = self._residual_weight(observations)
-        actions = self._sample(observations, noise, prefix, residual_weight)
-        start = self.config.n_obs_steps - 1
-        return actions[:, start : start + self.config.n_action_steps]
-
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls from the
@@ -313,20 +183,93 @@ class FDPPolicy(PreTrainedPolicy):
         input raises naming it, even between chunks, rather than acting on its stale history."""
         batch = {key: value for key, value in batch.items() if key != ACTION}
         self._require_inputs(batch)
-        self._monitor.observe(batch)
-        for key in self._monitor.keys:  # a de-prioritised input gone: its history is stale, not current
+        self.monitor.observe(batch)
+        for key in self.monitor.keys:  # a de-prioritised input gone: its history is stale, not current
             if key not in batch:
                 self._queues[key].clear()
         self._queues = populate_queues(self._queues, batch)
-        if not self._queues[ACTION]:
-            history = {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys if self._queues[key]}
-            self._queues[ACTION].extend(self._chunk(self._observations(history, inference=True), noise).transpose(0, 1))
+        if self.chunk_due:
+            window = self.observation_window()
+            self._queues[ACTION].extend(self._chunk(self.prepare_observations(window, inference=True), noise).transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+    # --- what the tools read (lerobot-fdp-inspect, influence, int8) -------------------------
+
+    @property
+    def chunk_due(self) -> bool:
+        """True when the next ``select_action`` samples a new chunk (no queued action left)."""
+        return not self._queues[ACTION]
+
+    def observation_window(self) -> dict[str, Tensor]:
+        """The queued observations ``select_action`` samples from: {key: (B, T, ...)} of the inputs with
+        any history."""
+        return {key: torch.stack(list(self._queues[key]), dim=1) for key in self.input_keys if self._queues[key]}
+
+    def residual_weight(self, observations: dict[str, Tensor | None]) -> tuple[Tensor | None, dict[str, Tensor]]:
+        """Each residual level's weight per sample for one chunk, (B, L) (CFG: the guidance term's,
+        L = 1), and the observations the networks read: ``residual_scale``, and 0 where a
+        de-prioritised input that the level reads failed and ``on_deprioritized_failure=base`` (a chain
+        keeps the levels below the failed input's group), the failed inputs replaced by zeros in a new
+        dict so that the encoders stay finite. The weight is None for scale 1 with nothing failed, and
+        for a base. Counts nothing (a diagnostic); acting on a chunk counts it (``_chunk``)."""
+        if self.model.composition.weighted_levels == 0:
+            return None, observations
+        return self._weigh(observations, self._failures(observations))
+
+    def _failures(self, observations: dict[str, Tensor | None]):
+        """The failed de-prioritised inputs of a chunk; raises under ``on_deprioritized_failure=error``."""
+        batch = _batch_size(observations)
+        device = next(x for x in observations.values() if x is not None).device
+        failures = self.monitor.check(observations, batch, device)
+        if failures.reasons and self.config.on_deprioritized_failure == "error":
+            key, reason = failures.first()
+            raise ValueError(
+                f"De-prioritised input '{key}' failed ({reason}) with --policy.on_deprioritized_failure=error; "
+                "'base' acts on the FDP base alone instead."
+            )
+        return failures
+
+    def _weigh(self, observations: dict[str, Tensor | None], failures) -> tuple[Tensor | None, dict[str, Tensor]]:
+        config, levels = self.config, self.model.composition.weighted_levels
+        fall_back = config.on_deprioritized_failure == "base" and bool(failures.reasons)
+        if not fall_back and config.residual_scale == 1.0:
+            return None, observations
+        batch = _batch_size(observations)
+        device = next(x for x in observations.values() if x is not None).device
+        weight = torch.full((batch, levels), float(config.residual_scale), device=device)
+        if not fall_back:
+            return weight, observations
+        priority, observations = self._priority, dict(observations)
+        for key, failed in failures.samples.items():  # level j reads groups 0 .. j
+            reads = torch.arange(1, levels + 1, device=device) >= priority.group_of(key)  # (L,)
+            weight = weight.masked_fill(failed[:, None] & reads[None, :], 0.0)
+        for key, failed in failures.samples.items():  # each key zeroed in its own failed samples only
+            x = observations[key]
+            if x is None:
+                observations[key] = torch.zeros((batch, config.n_obs_steps, *self._input_shape(key)), device=device)
+            else:
+                mask = failed.view(-1, *[1] * (x.ndim - 1))
+                observations[key] = torch.where(mask, torch.zeros_like(x), x)
+        return weight, observations
+
+    def _chunk(self, observations: dict[str, Tensor], noise: Tensor | None, prefix=None) -> Tensor:
+        """The executed slice of a sampled chunk: (B, n_action_steps, A). Counts the chunk and logs its
+        fallbacks."""
+        weight = None
+        if self.model.composition.weighted_levels:
+            failures = self._failures(observations)
+            self.monitor.record(failures, fell_back=self.config.on_deprioritized_failure == "base")
+            weight, observations = self._weigh(observations, failures)
+        actions = self.model.sample(observations, noise, prefix, weight)  # (B, H, A)
+        start = self.config.n_obs_steps - 1
+        return actions[:, start : start + self.config.n_action_steps]
+
+    # --- inputs -----------------------------------------------------------------------------
 
     def _tolerated_missing(self) -> tuple[str, ...]:
         """The inputs that may be absent at inference: the de-prioritised ones when the policy acts on
         the levels below them instead (``on_deprioritized_failure=base``)."""
-        return self._monitor.keys if self.config.on_deprioritized_failure == "base" else ()
+        return self.monitor.keys if self.config.on_deprioritized_failure == "base" else ()
 
     def _require_inputs(self, batch: dict[str, Tensor]) -> None:
         """Raise naming the first input this policy reads that ``batch`` lacks (and may not)."""
@@ -343,44 +286,84 @@ class FDPPolicy(PreTrainedPolicy):
                     "its last frame would be stale)."
                 )
 
+    def _input_shape(self, key: str) -> tuple[int, ...]:
+        """The shape of one observation of ``key`` as the networks read it (images cropped)."""
+        shape = tuple(self.config.input_features[key].shape)
+        if key in self.config.image_features and self.config.crop_shape is not None:
+            shape = (shape[0], *self.config.crop_shape)
+        return shape
+
+    def prepare_observations(
+        self, batch: dict[str, Tensor], crop_generator: torch.Generator | None = None, inference: bool = False
+    ) -> dict[str, Tensor | None]:
+        """The inputs this policy uses, checked and shaped (B, T, *feature shape); images cropped
+        (in training, one random window per camera for the whole batch, its offsets drawn from
+        ``crop_generator`` if given). At ``inference`` with ``on_deprioritized_failure=base``, a missing
+        de-prioritised input is None and its non-finite values are left to ``residual_weight``."""
+        tolerated = self._tolerated_missing() if inference else ()
+        observations = {}
+        for key in self.input_keys:
+            if key not in batch and key in tolerated:
+                observations[key] = None
+                continue
+            if key not in batch:
+                raise KeyError(f"Observation '{key}' is missing; this FDP policy reads {list(self.input_keys)}.")
+            x = batch[key]
+            expected = tuple(self.config.input_features[key].shape)
+            if tuple(x.shape[-len(expected) :]) != expected or x.ndim not in (len(expected) + 1, len(expected) + 2):
+                raise ValueError(
+                    f"Observation '{key}' has shape {tuple(x.shape)}; expected (B, {self.config.n_obs_steps}, "
+                    f"{', '.join(map(str, expected))}) or (B, {', '.join(map(str, expected))})."
+                )
+            if x.ndim == len(expected) + 1:
+                x = x.unsqueeze(1).expand(-1, self.config.n_obs_steps, *expected)
+            if x.shape[1] != self.config.n_obs_steps:
+                raise ValueError(
+                    f"Observation '{key}' holds {x.shape[1]} steps; n_obs_steps={self.config.n_obs_steps}."
+                )
+            observations[key] = x
+        _check_finite({key: x for key, x in observations.items() if key not in tolerated})
+        if self.config.crop_shape is not None:
+            crop = self._train_crop if self.training else self._eval_crop
+            if self.training and crop_generator is not None:  # one window per camera, drawn in key order
+                crop = _KeyedCrop(self.config.crop_shape, crop_generator)
+            for key in self.config.image_features:
+                if observations.get(key) is not None:
+                    x = observations[key]
+                    observations[key] = crop(x.flatten(0, 1)).unflatten(0, x.shape[:2])
+        return observations
+
+    # --- training ---------------------------------------------------------------------------
+
     @torch.no_grad()
     def validation_loss(self, batches) -> float:
         """The held-out loss of the EMA weights over preprocessed ``batches``, scored in this process as
         one of lerobot-train's evaluation rounds is (the value ``validation.json`` records)."""
-        was_training = self.training
+        was_training, validation = self.training, self.lifecycle.validation
         self.eval()
-        self._validation.close_round()  # nothing pending
+        validation.close_round()  # nothing pending
         for batch in batches:
             self.forward(batch)
-        self._validation.close_round()
+        validation.close_round()
         self.train(was_training)
-        return self._validation.last
+        return validation.last
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step (on every process): advance the EMA of the
         weights; share what the cameras showed in training between processes."""
         self.constant_frames.sync()
-        if not self.config.use_ema:
-            return
-        parameters = self._trainable_parameters()
-        if self._ema is None:
-            self._ema = EMAModel(
-                parameters, decay=self.config.ema_decay, use_ema_warmup=True, power=self.config.ema_power
-            )
-        else:
-            self._ema.step(parameters)
+        self.lifecycle.after_optimizer_step()
 
     def train(self, mode: bool = True) -> Self:
-        """Eval mode swaps the EMA weights in; train mode swaps the trained ones back. The
-        frozen base and frozen residual levels always stay in eval mode."""
+        """Eval mode swaps the EMA weights in; train mode swaps the trained ones back. The frozen
+        networks always stay in eval mode (``FDPModel.train``)."""
         super().train(mode)
-        if self.config.phase == "residual":
-            self.base.eval()
-            self.frozen_residuals.eval()
-        self._set_ema_weights(not mode)
+        self.lifecycle.use_ema_weights(not mode)
         if mode:
-            self._validation.close_round(step=self._train_steps)
+            self.lifecycle.validation.close_round(step=self.lifecycle.steps)
         return self
+
+    # --- files ------------------------------------------------------------------------------
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         """``model.safetensors`` holds the EMA weights; a trained policy adds its training state
@@ -389,18 +372,18 @@ class FDPPolicy(PreTrainedPolicy):
         0.6.1's (``lerobot_api``: later LeRobot saves as every process calls it, the main one writing)."""
         config, self.config = self.config, self.config.self_contained(self.base_source)
         try:
-            with self._ema_weights():
+            with self.lifecycle.ema_weights():
                 save_lerobot_weights(super()._save_pretrained, save_directory, state_dict)
         finally:
             self.config = config
         if not writes_files():
             return
-        if self._validation.history:  # the loss at this checkpoint's step, and the curve so far
-            step = self._train_steps
-            write_validation(save_directory, step, self._validation.at(step), self._validation.history)
-        if (not self._saving_for_hub and (self._train_steps or self._ema is not None)
-                and whole_state(self, state_dict)):
-            self._save_training_state(Path(save_directory) / TRAINING_STATE_FILE)
+        lifecycle = self.lifecycle
+        if lifecycle.validation.history:  # the loss at this checkpoint's step, and the curve so far
+            step = lifecycle.steps
+            write_validation(save_directory, step, lifecycle.validation.at(step), lifecycle.validation.history)
+        if not self._saving_for_hub and lifecycle.started and whole_state(self, state_dict):
+            lifecycle.save(Path(save_directory) / TRAINING_STATE_FILE)
 
     @contextmanager
     def _for_hub(self):
@@ -441,7 +424,7 @@ class FDPPolicy(PreTrainedPolicy):
         if training_state:
             path = Path(pretrained_name_or_path) / TRAINING_STATE_FILE
             if path.is_file():
-                policy._load_training_state(path)
+                policy.lifecycle.load(path, eval_mode=not policy.training)
             else:
                 logging.warning(
                     "FDP: no %s in '%s': training continues from its EMA weights with a fresh EMA.",
@@ -450,307 +433,32 @@ class FDPPolicy(PreTrainedPolicy):
                 )
         inference = not training_state and kwargs.get("dataset_stats") is None
         if policy.config.inference_quantization == "int8" and inference:
-            policy._int8 = Int8Inference(policy)
+            policy.model.int8 = Int8Inference(policy.model, weights_tag=lambda: policy.lifecycle.ema_active)
         return policy
-
-    def _trainable_names(self) -> list[str]:
-        return [name for name, p in self.named_parameters() if p.requires_grad]
-
-    def _save_training_state(self, path: Path) -> None:
-        """Raw weights and EMA shadow of the trainable parameters only (a residual's frozen base is in
-        ``model.safetensors``), with the EMA step, the training step and the draw seed."""
-        metadata = {
-            "format": TRAINING_STATE_FORMAT,
-            "train_steps": str(self._train_steps),
-            "draw_seed": str(self._draw_seed),
-        }
-        tensors = {}
-        if self._ema is not None:
-            parameters = self._trainable_parameters()
-            raw = self._ema.temp_stored_params if self._ema_active else parameters
-            for name, weight, shadow in zip(self._trainable_names(), raw, self._ema.shadow_params, strict=True):
-                tensors[f"raw.{name}"] = weight.detach().cpu().contiguous()
-                tensors[f"ema.{name}"] = shadow.detach().cpu().contiguous()
-            metadata["ema_step"] = str(self._ema.optimization_step)
-        save_file(tensors, str(path), metadata=metadata)
-
-    def _load_training_state(self, path: Path) -> None:
-        """Restore what ``_save_training_state`` wrote: the EMA (shadow and step) and the raw weights,
-        which go into the parameters when the policy next enters train mode (in eval mode the EMA
-        weights, those of ``model.safetensors``, stay in)."""
-        with safe_open(str(path), framework="pt") as handle:
-            metadata = handle.metadata() or {}
-        tensors = load_file(str(path))
-        self._train_steps = int(metadata.get("train_steps", 0))
-        self._draw_seed = int(metadata.get("draw_seed", self._draw_seed))
-        names, parameters = self._trainable_names(), self._trainable_parameters()
-        saved = {key.split(".", 1)[1] for key in tensors if key.startswith("raw.")}
-        if saved and saved != set(names):
-            raise ValueError(
-                f"{path} does not fit this policy's trainable parameters: missing {sorted(set(names) - saved)}, "
-                f"unexpected {sorted(saved - set(names))}."
-            )
-        if not saved:
-            return
-        raw = [tensors[f"raw.{name}"] for name in names]
-        self._set_ema_weights(False)
-        if not self.config.use_ema or "ema_step" not in metadata:
-            with torch.no_grad():
-                for parameter, weight in zip(parameters, raw, strict=True):
-                    parameter.copy_(weight)
-            return
-        self._ema = EMAModel(
-            parameters, decay=self.config.ema_decay, use_ema_warmup=True, power=self.config.ema_power
-        )
-        self._ema.shadow_params = [
-            tensors[f"ema.{name}"].to(device=p.device, dtype=p.dtype) for name, p in zip(names, parameters, strict=True)
-        ]
-        self._ema.optimization_step = int(metadata["ema_step"])
-        with torch.no_grad():
-            for parameter, weight in zip(parameters, raw, strict=True):
-                parameter.copy_(weight)
-        self._ema_active = False
-        self._set_ema_weights(not self.training)  # eval mode: the EMA weights in, the raw ones stored
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         return build_model_card(self.config, dataset_repo_id, license=license, tags=tags)
 
-    # --- noise prediction -------------------------------------------------------------------
 
-    @property
-    def residual_levels(self) -> list[nn.Module]:
-        """The residual networks, lowest level first: the frozen ones, then the trained one."""
-        return [*self.frozen_residuals, self.residual] if self.residual is not None else []
+def _checkpoint_keys(module, state_dict, prefix, local_metadata) -> None:
+    """State-dict hook: ``model.base.`` -> ``base.`` (the checkpoint's keys), in place, order kept."""
+    inner = prefix + MODEL_PREFIX
+    items = list(state_dict.items())
+    state_dict.clear()
+    for key, value in items:
+        state_dict[prefix + key.removeprefix(inner) if key.startswith(inner) else key] = value
 
-    def _context(self, observations: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, ...] | Tensor | None]:
-        """Observation encodings, computed once per chunk: (base conditioning, one context per
-        residual level); cfg: (conditioning on all inputs, on the prioritised ones); a base: (its
-        conditioning, None)."""
-        base_cond = self.base.encode(observations)
-        if self.config.phase == "cfg":
-            batch = base_cond.shape[0]
-            drop_all = {
-                key: torch.ones(batch, dtype=torch.bool, device=base_cond.device)
-                for key in self.deprioritized_keys
-            }
-            return base_cond, self.base.encode(observations, drop_all)
-        if self.config.phase == "base":
-            return base_cond, None
-        return base_cond, tuple(level.encode(observations) for level in self.residual_levels)
 
-    def _predicted_noise(
-        self,
-        x: Tensor,
-        timesteps: Tensor,
-        context,
-        modulations: dict | None = None,
-        residual_weight: Tensor | None = None,
-    ) -> Tensor:
-        """The sampling rule of each method. (B, H, A) -> (B, H, A). ``modulations``: this step's
-        precomputed AdaLN modulations (``_step_modulations``), else they are computed here.
-        ``residual_weight`` (B, L): each residual level's (cfg: the guidance term's) weight per
-        sample (``_residual_weight``); None is weight 1."""
-        config = self.config
-        base_cond, other = context  # (B, D); per level (B, S, D) or (B, D); cfg's (B, D)
-        base_mod, residual_mod = (modulations["base"], modulations["residual"]) if modulations else (None, None)
-        if config.phase == "base":
-            return self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
-        if config.phase == "cfg":
-            both = self.base(
-                torch.cat([x, x]),
-                torch.cat([timesteps, timesteps]),
-                torch.cat([base_cond, other]),
-                modulations=base_mod,
-            )  # (2B, H, A)
-            full, prioritized = both.chunk(2)  # 2 x (B, H, A)
-            if residual_weight is not None:  # (B, 1) -> (B, H, A)
-                return prioritized + residual_weight.view(-1, 1, 1) * (1 + config.cfg_weight) * (full - prioritized)
-            return (1 + config.cfg_weight) * full - config.cfg_weight * prioritized  # (B, H, A)
-        weights = [None] * len(other) if residual_weight is None else residual_weight.T.to(x.dtype)  # L x (B,)
-        residual_mod = residual_mod or [None] * len(other)
-        if config.composition == "blockwise":
-            block_residuals = None  # summed over the levels, lowest first: n_layers x (B, H, D)
-            for level, level_context, weight in zip(self.residual_levels, other, weights, strict=True):
-                outputs = level(x, timesteps, level_context)  # n_layers x (B, H, D)
-                if weight is not None:
-                    outputs = [weight.view(-1, 1, 1) * r for r in outputs]
-                if block_residuals is not None:
-                    outputs = [below + r for below, r in zip(block_residuals, outputs, strict=True)]
-                block_residuals = outputs
-            # (B, H, A)
-            return self.base(x, timesteps, base_cond, block_residuals=block_residuals, modulations=base_mod)
-        eps = self.base(x, timesteps, base_cond, modulations=base_mod)  # (B, H, A)
-        levels = zip(self.residual_levels, other, weights, residual_mod, strict=True)
-        for level, level_context, weight, level_mod in levels:
-            scale = config.poco_weight if config.composition == "poco" else 1.0
-            if weight is not None:
-                scale = scale * weight.view(-1, 1, 1)
-            eps = eps + scale * level(x, timesteps, level_context, modulations=level_mod)  # (B, H, A)
-        return eps
+def _model_keys(module, state_dict, prefix, *args) -> None:
+    """Load pre-hook: the checkpoint's ``base.`` -> ``model.base.`` (and the residuals'), in place."""
+    for key in [k for k in state_dict if k.startswith(tuple(prefix + n for n in NETWORKS))]:
+        state_dict[prefix + MODEL_PREFIX + key.removeprefix(prefix)] = state_dict.pop(key)
 
-    def _training_noise(
-        self, x: Tensor, timesteps: Tensor, observations: dict[str, Tensor], uniforms: Tensor | None = None
-    ) -> Tensor:
-        """The prediction the loss compares with the true noise. The frozen base has no trainable
-        parameters, so in the residual phase the loss is ``||eps - eps_theta - eps_phi||^2``.
-        ``uniforms``: (B,) keyed draws for CFG's drop (else the global RNG)."""
-        config = self.config
-        if config.phase == "cfg":
-            drop = self._cfg_drop(x.shape[0], x.device, uniforms)
-            return self.base(x, timesteps, self.base.encode(observations, drop))
-        if config.phase == "residual" and config.composition == "poco":  # two groups: one residual level
-            return self.residual(x, timesteps, self.residual.encode(observations))
-        return self._predicted_noise(x, timesteps, self._context(observations))
 
-    def _cfg_drop(self, batch: int, device: torch.device, uniforms: Tensor | None = None) -> dict[str, Tensor]:
-        """CFG training's drop mask: one draw per sample, shared by every de-prioritised key, so a
-        sample is conditioned on all modalities or, with probability ``cfg_drop_prob``, on the
-        prioritised group alone (the two conditions sampling composes), never on part of the group.
-        {key: (B,) bool}."""
-        uniforms = torch.rand(batch, device=device) if uniforms is None else uniforms  # (B,)
-        dropped = uniforms < self.config.cfg_drop_prob  # (B,)
-        return dict.fromkeys(self.deprioritized_keys, dropped)
-
-    def _sample(
-        self,
-        observations: dict[str, Tensor],
-        noise: Tensor | None,
-        prefix: ChunkPrefix | None = None,
-        residual_weight: Tensor | None = None,
-    ) -> Tensor:
-        """The sampler (``--policy.sampler``: DDIM, DPM-Solver++ or UniPC, ``samplers``) over the
-        composed noise prediction. Returns the whole chunk (B, H, A); with a ``prefix``, each step's
-        prediction is pulled towards it (``ChunkPrefix.guide``); ``residual_weight`` (B,) weighs the
-        residual (``_residual_weight``).
-
-        Everything fixed within a chunk is computed once: the observation encodings and the AdaLN
-        modulations of the networks whose conditioning does not depend on the noisy actions, for
-        all steps in one batch. The chunk itself stays float32; the networks run in ``dtype``, or,
-        for a policy loaded with ``inference_quantization=int8``, with int8 Linears in eval mode.
-        """
-        int8 = self._int8.swapped(self) if self._int8 is not None and not self.training else nullcontext()
-        with int8:
-            with self._autocast():
-                context = self._context(observations)
-                step_modulations = self._step_modulations(context)
-            batch = context[0].shape[0]
-            shape = (batch, self.config.horizon, self.config.action_feature.shape[0])
-            x = noise if noise is not None else torch.randn(shape, device=context[0].device)
-            denoise = self._denoiser()
-            for t, modulations in zip(self.sampler.timesteps, step_modulations, strict=True):
-                timesteps = torch.full((batch,), int(t), dtype=torch.long, device=x.device)
-                with self._autocast():
-                    eps = denoise(x, timesteps, context, modulations, residual_weight).float()  # (B, H, A)
-                if prefix is not None:
-                    eps = prefix.guide(eps, x, self.sampler.alphas_cumprod[int(t)].to(x.device))
-                x = self.sampler.step(eps, t, x).prev_sample  # (B, H, A), float32
-        return x
-
-    def _step_modulations(self, context) -> list[dict[str, list[Tensor] | None]]:
-        """Per sampling step, the AdaLN modulations of the base (and of an output/PoCo residual, whose
-        conditioning is fixed too), computed for every step at once: one matmul per layer reads its
-        weights once per chunk. The block-wise residual is conditioned on the noisy actions, so its
-        modulations are computed at each step."""
-        config = self.config
-        base_cond, other = context
-        steps = self.sampler.timesteps.to(base_cond.device)  # (S,)
-
-        def per_step(dit, cond: Tensor) -> list[list[Tensor]]:  # cond (N, D) -> S x [n_layers + 1 tensors]
-            rows = cond.shape[0]
-            modulations = dit.modulations(steps.repeat_interleave(rows), cond.repeat(len(steps), 1))  # (S*N, k) each
-            return [list(step) for step in zip(*(m.split(rows) for m in modulations), strict=True)]
-
-        base = per_step(self.base.dit, torch.cat([base_cond, other]) if config.phase == "cfg" else base_cond)
-        residual = [None] * len(steps)
-        if config.phase == "residual" and config.composition != "blockwise":  # per step, one list per level
-            per_level = [per_step(level.dit, c) for level, c in zip(self.residual_levels, other, strict=True)]
-            residual = [list(step) for step in zip(*per_level, strict=True)]
-        return [{"base": b, "residual": r} for b, r in zip(base, residual, strict=True)]
-
-    def _denoiser(self):
-        """``_predicted_noise``, compiled once with ``torch.compile`` when ``compile_model`` is set
-        (CUDA graphs on a GPU)."""
-        if not self.config.compile_model:
-            return self._predicted_noise
-        if self._compiled_denoiser is None:
-            mode = "reduce-overhead" if self.config.device.startswith("cuda") else None
-            self._compiled_denoiser = torch.compile(self._predicted_noise, mode=mode, dynamic=False)
-        return self._compiled_denoiser
-
-    def _autocast(self):
-        """Mixed precision in ``config.dtype`` (a no-op for float32). Inside lerobot-train, accelerate's
-        autocast for the same dtype is already active and this nests as a no-op."""
-        if self.config.dtype == "float32":
-            return nullcontext()
-        device_type = next(self.parameters()).device.type
-        return torch.autocast(device_type, dtype=self.config.torch_dtype)
-
-    # --- inputs -----------------------------------------------------------------------------
-
-    def _observations(
-        self, batch: dict[str, Tensor], crop_generator: torch.Generator | None = None, inference: bool = False
-    ) -> dict[str, Tensor | None]:
-        """The inputs this policy uses, checked and shaped (B, T, *feature shape); images cropped
-        (in training, one random window per camera for the whole batch, its offsets drawn from
-        ``crop_generator`` if given). At ``inference`` with ``on_deprioritized_failure=base``, a missing
-        de-prioritised input is None and its non-finite values are left to ``_residual_weight``."""
-        tolerated = self._tolerated_missing() if inference else ()
-        observations = {}
-        for key in self.input_keys:
-            if key not in batch and key in tolerated:
-                observations[key] = None
-                continue
-            if key not in batch:
-                raise KeyError(f"Observation '{key}' is missing; this FDP policy reads {list(self.input_keys)}.")
-            x = batch[key]
-            expected = tuple(self.config.input_features[key].shape)
-            if tuple(x.shape[-len(expected) :]) != expected or x.ndim not in (len(expected) + 1, len(expected) + 2):
-                raise ValueError(
-                    f"Observation '{key}' has shape {tuple(x.shape)}; expected (B, {self.config.n_obs_steps}, "
-                    f"{', '.join(map(str, expected))}) or (B, {', '.join(map(str, expected))})."
-                )
-            if x.ndim == len(expected) + 1:
-                x = x.unsqueeze(1).expand(-1, self.config.n_obs_steps, *expected)
-            if x.shape[1] != self.config.n_obs_steps:
-                raise ValueError(
-                    f"Observation '{key}' holds {x.shape[1]} steps; n_obs_steps={self.config.n_obs_steps}."
-                )
-            observations[key] = x
-        _check_finite({key: x for key, x in observations.items() if key not in tolerated})
-        if self.config.crop_shape is not None:
-            crop = self._train_crop if self.training else self._eval_crop
-            if self.training and crop_generator is not None:  # one window per camera, drawn in key order
-                crop = _KeyedCrop(self.config.crop_shape, crop_generator)
-            for key in self.config.image_features:
-                if observations.get(key) is not None:
-                    x = observations[key]
-                    observations[key] = crop(x.flatten(0, 1)).unflatten(0, x.shape[:2])
-        return observations
-
-    # --- EMA --------------------------------------------------------------------------------
-
-    def _trainable_parameters(self) -> list[torch.nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
-
-    def _set_ema_weights(self, active: bool) -> None:
-        if self._ema is None or active == self._ema_active:
-            return
-        parameters = self._trainable_parameters()
-        if active:
-            self._ema.store(parameters)
-            self._ema.copy_to(parameters)
-        else:
-            self._ema.restore(parameters)
-        self._ema_active = active
-
-    @contextmanager
-    def _ema_weights(self):
-        was_active = self._ema_active
-        self._set_ema_weights(True)
-        try:
-            yield
-        finally:
-            self._set_ema_weights(was_active)
+def _reported_keys(module, incompatible_keys) -> None:
+    """Load post-hook: missing and unexpected keys named as in the checkpoint (no ``model.``)."""
+    for names in (incompatible_keys.missing_keys, incompatible_keys.unexpected_keys):
+        names[:] = [name.replace(MODEL_PREFIX, "", 1) if name.split(".")[0] == "model" else name for name in names]
 
 
 class _KeyedCrop:

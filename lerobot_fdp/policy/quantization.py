@@ -4,9 +4,9 @@ At batch 1, sampling a chunk is bound by reading the denoising networks' weights
 per denoising step. ``Int8Inference`` holds int8 copies of those networks' ``nn.Linear`` layers
 (torch.ao dynamic quantisation: int8 weights with one scale per output channel, activations
 quantised per call, fbgemm/onednn kernels) and swaps them in for the duration of one chunk's
-sampling (``swapped``). Measured here, dynamic int8 ran a DiT-S-shaped Linear stack 3-4x faster
-than float32 at 6-16 rows, while weight-only int8 (``torch._weight_int8pack_mm``) was 8x slower
-than float32 on this CPU, so dynamic quantisation is the one used.
+sampling (``swapped``). Dynamic quantisation is the one used, not weight-only int8
+(``torch._weight_int8pack_mm``); the measurements that chose it, and int8's latency and accuracy,
+are in docs/inference.md.
 
 The float32 weights stay the policy's parameters: ``state_dict``, ``save_pretrained``, training and
 the EMA never see int8, and nothing is quantised outside sampling. The int8 copies are rebuilt when
@@ -113,9 +113,15 @@ class Int8Inference:
     loaded for inference (``FDPPolicy.from_pretrained``); raises before any episode where this CPU
     cannot run int8."""
 
-    def __init__(self, policy: nn.Module, scope: str | None = None, keep_float: tuple[str, ...] = ()):
-        """``scope``: ``--policy.int8_scope`` (None: the policy's config). ``keep_float``: prefixes of
-        qualified Linear names also kept float32 (a measurement's knob: ``benchmarks.inference_fidelity``)."""
+    def __init__(self, policy: nn.Module, scope: str | None = None, keep_float: tuple[str, ...] = (),
+                 weights_tag=None):
+        """``policy``: the module holding the denoising networks (``FDPModel``: ``base``, ``residual``,
+        ...), with its ``config``. ``scope``: ``--policy.int8_scope`` (None: the config's).
+        ``keep_float``: prefixes of qualified Linear names also kept float32 (a measurement's knob:
+        ``benchmarks.inference_fidelity``). ``weights_tag``: a callable telling which weights a swap
+        through ``.data`` put in, which the tensors' versions do not show (the EMA's
+        ``TrainingLifecycle.ema_active``)."""
+        self._weights_tag = weights_tag or (lambda: None)
         device = next(policy.parameters()).device
         check_int8_settings(str(device), policy.config.dtype, policy.config.compile_model)
         check_int8_kernels()
@@ -132,12 +138,11 @@ class Int8Inference:
             len(self._int8),
         )
 
-    @staticmethod
-    def _state(policy: nn.Module, linears: dict[str, nn.Linear]) -> tuple:
+    def _state(self, linears: dict[str, nn.Linear]) -> tuple:
         """What identifies the float32 weights: each tensor's storage and in-place version, and which of
         the EMA or the trained weights are in (diffusers' EMA swaps them through ``.data``)."""
         tensors = [t for linear in linears.values() for t in (linear.weight, linear.bias) if t is not None]
-        return getattr(policy, "_ema_active", None), tuple((t.data_ptr(), t._version) for t in tensors)
+        return self._weights_tag(), tuple((t.data_ptr(), t._version) for t in tensors)
 
     @staticmethod
     def _check_on_cpu(linears: dict[str, nn.Linear]) -> None:
@@ -160,7 +165,7 @@ class Int8Inference:
             if not name.startswith(self.keep_float)
         }
         self._check_on_cpu(linears)  # every chunk: a move to another device rebuilds nothing unchecked
-        state = self._state(policy, linears)
+        state = self._state(linears)
         if state != self._fingerprint:
             with torch.no_grad():
                 self._int8 = {name: _int8_linear(linear) for name, linear in linears.items()}

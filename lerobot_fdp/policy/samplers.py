@@ -24,10 +24,13 @@ which reach DDIM's quality in fewer steps; three small additions fit them to FDP
 
 Both predict ``x0`` with ``a_t = alphas_cumprod[t]`` and end on ``x0`` (``final_sigmas_type="zero"``),
 so real-time chunking's inpainting (``chunk_inpainting``, which rewrites the noise prediction the
-same way) works with every sampler, and the committed actions equal the previous chunk's left-over.
+same way, with ``predicted_x0`` and ``implied_eps``) works with every sampler, and the committed
+actions equal the previous chunk's left-over.
 """
 
 from __future__ import annotations
+
+import numbers
 
 import numpy as np
 import torch
@@ -39,13 +42,27 @@ SAMPLERS = ("ddim", "dpm_solver", "unipc")
 MIN_ALPHA_CUMPROD = 0.02
 
 
+def predicted_x0(eps: Tensor, x: Tensor, alpha_cumprod: Tensor) -> Tensor:
+    """The clean chunk that the noise prediction ``eps`` implies at the sample ``x`` (epsilon
+    parameterisation, ``a = alpha_cumprod``): ``x0 = (x_t - sqrt(1 - a) eps) / sqrt(a)``.
+    eps, x: (B, H, A); alpha_cumprod: the step's scalar cumulative alpha. Returns (B, H, A).
+    The inverse of :func:`implied_eps`."""
+    return (x - (1 - alpha_cumprod).sqrt() * eps) / alpha_cumprod.sqrt()
+
+
+def implied_eps(x0: Tensor, x: Tensor, alpha_cumprod: Tensor) -> Tensor:
+    """The noise prediction that implies the clean chunk ``x0`` at the sample ``x``:
+    ``eps = (x_t - sqrt(a) x0) / sqrt(1 - a)`` (``a = alpha_cumprod``, below 1). x0, x: (B, H, A).
+    The inverse of :func:`predicted_x0`."""
+    return (x - alpha_cumprod.sqrt() * x0) / (1 - alpha_cumprod).sqrt()
+
+
 def clip_x0(eps: Tensor, x: Tensor, alpha_cumprod: Tensor, clip_range: float) -> Tensor:
     """DDIM's clipping rule as a sample for a solver that reads ``x0`` from (sample, ``eps``): ``x`` moved by
     ``sqrt(a_t) (clip(x0) - x0)``, so that with the raw ``eps`` it implies the clipped clean chunk.
     eps, x: (B, H, A); alpha_cumprod: the step's scalar cumulative alpha. Returns (B, H, A)."""
-    sqrt_alpha = alpha_cumprod.sqrt()
-    x0 = (x - (1 - alpha_cumprod).sqrt() * eps) / sqrt_alpha  # (B, H, A)
-    return x + sqrt_alpha * (x0.clamp(-clip_range, clip_range) - x0)  # (B, H, A)
+    x0 = predicted_x0(eps, x, alpha_cumprod)  # (B, H, A)
+    return x + alpha_cumprod.sqrt() * (x0.clamp(-clip_range, clip_range) - x0)  # (B, H, A)
 
 
 def chunk_timesteps(alphas_cumprod: Tensor, num_inference_steps: int) -> np.ndarray:
@@ -59,12 +76,9 @@ def chunk_timesteps(alphas_cumprod: Tensor, num_inference_steps: int) -> np.ndar
     spacings stop at ``t >= T / n`` and return that step's ``x0`` estimate, a posterior mean, instead.
     The first is ``t_max`` (89 of FDP's 100-step cosine schedule), not ``T - 1``: there
     (``alphas_cumprod`` 2.4e-7) the ``x0`` estimate multiplies the network's noise error by 2000, and
-    the multistep solvers carry that estimate into every later step. On a Gaussian target
-    (``tests/test_samplers.py``), the largest difference from the exact 100-step DDIM chunk at 4 / 8
-    DPM-Solver++ steps, with an exact noise prediction / with an error of 0.01 added to it, was
-    0.45 / 0.24 and 0.43 / 0.23 with diffusers' ``linspace`` spacing; 0.06 / 0.05 and 0.23 / 0.15
-    time-quadratic from ``T - 1``; 0.03 / 0.07 and 0.03 / 0.06 from ``t_max`` (DDIM as FDP runs it:
-    0.33 / 0.18 either way)."""
+    the multistep solvers carry that estimate into every later step. How far each spacing (this one,
+    diffusers' ``linspace``, time-quadratic from ``T - 1``) lands from the exact 100-step DDIM chunk on
+    a Gaussian target: docs/inference.md (``tests/test_samplers.py``)."""
     alphas_cumprod, n = np.asarray(alphas_cumprod.double()), num_inference_steps
     t_max = int(np.flatnonzero(alphas_cumprod >= MIN_ALPHA_CUMPROD).max())
     if n > t_max + 1:  # more steps than timesteps from t_max: every one from T - 1 on
@@ -119,16 +133,32 @@ class UniPCChunkScheduler(_ChunkSampling, UniPCMultistepScheduler):
         return super().multistep_uni_c_bh_update(*args, **kwargs) + self.clip_shift
 
 
+def check_num_inference_steps(num_inference_steps, num_train_timesteps: int | None = None) -> None:
+    """Raise ValueError naming ``--policy.num_inference_steps`` unless it is an integer >= 1 and, where
+    ``num_train_timesteps`` is known (None: not yet, as in a residual phase before its base is read), at
+    most that: a sampler takes at most one step per training timestep. ``FDPConfig`` runs it at config
+    parse and again once ``num_train_timesteps`` is known; ``make_sampler`` for direct callers."""
+    if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, numbers.Integral) or (
+        num_inference_steps < 1
+    ):
+        raise ValueError(
+            f"--policy.num_inference_steps={num_inference_steps} must be an integer >= 1 "
+            "(and at most num_train_timesteps)."
+        )
+    if num_train_timesteps is not None and num_inference_steps > num_train_timesteps:
+        raise ValueError(
+            f"--policy.num_inference_steps={num_inference_steps} must be at most num_train_timesteps="
+            f"{num_train_timesteps}: a sampler takes at most one step per training timestep."
+        )
+
+
 def make_sampler(sampler: str, noise_scheduler: DDPMScheduler, num_inference_steps: int):
     """The scheduler that samples a chunk in ``num_inference_steps`` steps over ``noise_scheduler``'s
     (the training DDPM's) noise schedule. ``ddim``: exactly FDP's DDIM scheduler as before."""
     if sampler not in SAMPLERS:
         raise ValueError(f"--policy.sampler='{sampler}' is not one of {', '.join(SAMPLERS)}.")
     train_steps = noise_scheduler.config.num_train_timesteps
-    if not 1 <= num_inference_steps <= train_steps:
-        raise ValueError(
-            f"--policy.num_inference_steps={num_inference_steps} must be in [1, num_train_timesteps={train_steps}]."
-        )
+    check_num_inference_steps(num_inference_steps, train_steps)
     if sampler == "ddim":
         scheduler = DDIMScheduler.from_config(noise_scheduler.config)
         scheduler.set_timesteps(num_inference_steps)

@@ -83,15 +83,15 @@ def run_episode(cfg, env, policy, preprocessor, postprocessor, env_pre, env_post
         batch = preprocess_observation(observation)
         batch["task"] = [""]
         batch = preprocessor(env_pre(batch))
-        new_chunk = not policy._queues[ACTION]
+        new_chunk = policy.chunk_due
         noise = torch.randn(1, policy.config.horizon, policy.config.action_feature.shape[0])
         with torch.inference_mode():
             action = policy.select_action(batch, noise=noise)
         if new_chunk:
             chunk += 1
-            history = {k: torch.stack(list(policy._queues[k]), dim=1) for k in policy.input_keys}
+            window = policy.observation_window()
             with torch.inference_mode():
-                diagnostics = chunk_influence(policy, policy._observations(history, inference=True), noise, means)
+                diagnostics = chunk_influence(policy, policy.prepare_observations(window, inference=True), noise, means)
             if camera is not None:
                 frames.append((step, (batch[camera][0].clamp(-3, 3).cpu().numpy())))
         action = env_post({ACTION: postprocessor(action)})[ACTION]

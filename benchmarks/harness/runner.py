@@ -1,8 +1,8 @@
 """A resumable experiment runner over LeRobot's real CLIs: record demos with the project's experts,
 train every method with ``lerobot-train`` under one budget, evaluate with ``lerobot-eval``.
 
-Used by ``examples/demo.py`` (small, end to end) and ``benchmarks/evidence.py`` (the published
-benchmark; its tables and plots are ``benchmarks/report.py``). Every step is a subprocess of the
+Used by ``examples/demo.py`` (small, end to end) and ``benchmarks/experiments/evidence.py`` (the published
+benchmark; its tables and plots are ``benchmarks/harness/report.py``). Every step is a subprocess of the
 real command; a step whose output already exists is not run again, so an interrupted benchmark
 resumes where it stopped, and an interrupted training continues from its last checkpoint
 (``lerobot-train --resume=true``, which ends bit for bit where an uninterrupted run does:
@@ -160,7 +160,7 @@ def file_lock(path: Path) -> Iterator[None]:
 
 def root_lock(root: Path):
     """Hold an exclusive lock on an evidence root's rows across processes: the runners that share a
-    root, and ``benchmarks.report`` rewriting its tables, take turns."""
+    root, and ``benchmarks.harness.report`` rewriting its tables, take turns."""
     return file_lock(root / ".results.lock")
 
 

@@ -1,7 +1,7 @@
 """A camera that fails for a long stretch (``--env.shift=blackout``): FDP falling back to its base
 against FDP acting on the black frames (the paper's FDP) and DP-DiT, which has no base to fall back to.
 
-Reuses the trained units of an evidence root (``benchmarks.evidence``: the checkpoint each unit's
+Reuses the trained units of an evidence root (``benchmarks.experiments.evidence``: the checkpoint each unit's
 selection rule chose) and evaluates, on the test episodes of that root (50 from env seed 1000):
 
 | cell | policy | --env.shift | --policy.on_deprioritized_failure / flags |
@@ -15,7 +15,7 @@ selection rule chose) and evaluates, on the test episodes of that root (50 from 
 and counts the chunks that acted on the base alone (the policy's ``FDP fallback total`` log line).
 The default-scene success of DP-DiT and FDP are that root's own test cells (same episodes).
 
-    .venv/bin/python -m benchmarks.fallback --root benchmarks/results/push-v3-vision-narrow --task push-v3 \\
+    .venv/bin/python -m benchmarks.experiments.fallback --root benchmarks/results/push-v3-vision-narrow --task push-v3 \\
         --placement narrow --cameras corner2 --image-size 64 --demos 25 --seed 0 --jobs 2
 
 Writes ``<root>/fallback-seed<seed>.json`` and ``.md`` (the evaluations run under ``<root>/fallback/``).
@@ -28,8 +28,8 @@ import json
 import re
 from pathlib import Path
 
-from benchmarks.bootstrap import paired_difference
-from benchmarks.runner import Budget, Runner, Task
+from benchmarks.harness.bootstrap import paired_difference
+from benchmarks.harness.runner import Budget, Runner, Task
 
 CELLS = {  # name: (run folder, shift, on_deprioritized_failure, extra policy flags)
     "dp_dit": ("dp_dit", "blackout", "ignore", ()),

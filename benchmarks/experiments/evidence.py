@@ -2,12 +2,12 @@
 
 Low-dimensional comparison (all methods, both priority orders), e.g. Adroit Door:
 
-    .venv/bin/python -m benchmarks.evidence --root runs/evidence --env adroit --task door \\
+    .venv/bin/python -m benchmarks.experiments.evidence --root runs/evidence --env adroit --task door \\
         --demos 10 25 --seeds 0 1 2 --priorities "prop>env-state" "env-state>prop"
 
 Vision task (state + camera only), robustness to shifts and few-shot adaptation on 5 shifted demos:
 
-    .venv/bin/python -m benchmarks.evidence --root runs/evidence --env adroit --task door \\
+    .venv/bin/python -m benchmarks.experiments.evidence --root runs/evidence --env adroit --task door \\
         --cameras top --demos 25 --seeds 0 1 2 --methods dp_dit fdp_blockwise \\
         --priorities "prop>vision" "vision>prop" --shifts none color distractor occlusion --adapt 5
 
@@ -31,8 +31,8 @@ import os
 import threading
 from pathlib import Path
 
-from benchmarks.report import markdown_table, summarise, write_report
-from benchmarks.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, root_lock
+from benchmarks.harness.report import markdown_table, summarise, write_report
+from benchmarks.harness.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, root_lock
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",

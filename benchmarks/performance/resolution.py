@@ -18,9 +18,9 @@
 Run from the repository root (``OMP_NUM_THREADS=1`` unless set: the loader workers take the other
 cores):
 
-    .venv/bin/python -m benchmarks.resolution                                  # paper-sized DiT-S, batch 64
-    .venv/bin/python -m benchmarks.resolution --tiny --steps 2 --warmup 1 --batch-size 4 --episodes 2 --frames 24
-    .venv/bin/python -m benchmarks.resolution --device cuda --num-workers 8
+    .venv/bin/python -m benchmarks.performance.resolution                                  # paper-sized DiT-S, batch 64
+    .venv/bin/python -m benchmarks.performance.resolution --tiny --steps 2 --warmup 1 --batch-size 4 --episodes 2 --frames 24
+    .venv/bin/python -m benchmarks.performance.resolution --device cuda --num-workers 8
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from benchmarks.runner import BIN, ENV
+from benchmarks.harness.runner import BIN, ENV
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.processor_fdp import resize_images
@@ -99,9 +99,9 @@ def parameter_counts(args, workdir: Path) -> str:
                              priority="prop>vision", phase="residual",
                              base_path=str(workdir / f"count-base-{size}"))
         residual_policy = FDPPolicy(residual)
-        rows["FDP blockwise residual (conv)"][size] = millions(residual_policy.residual)
+        rows["FDP blockwise residual (conv)"][size] = millions(residual_policy.model.residual)
         # Without the bound each camera's patch would be its whole native image (3 x H x W x width).
-        patch = residual_policy.residual.tokenizer.embed["observation_images_front"].weight.shape
+        patch = residual_policy.model.residual.tokenizer.embed["observation_images_front"].weight.shape
         unbounded[size] = rows["FDP blockwise residual (conv)"][size] + len(CAMERAS) * patch[0] * 3 * (
             height * width - patch[2] * patch[3]
         ) / 1e6

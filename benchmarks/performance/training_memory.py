@@ -3,7 +3,7 @@
 For DP-DiT (``prop,vision``: one DiT on every input), FDP's base (``prop>vision`` phase 1: a DiT on
 the proprioception alone) and FDP's block-wise residual (phase 2: the ViT residual with conv zero
 layers over the frozen base), with the paper's DiT-S (12 layers x 384, 6 heads) and
-``benchmarks/speed.py``'s ``cameras`` setting (state 27, two 96x96 cameras, 2 observation steps, a
+``benchmarks/performance/speed.py``'s ``cameras`` setting (state 27, two 96x96 cameras, 2 observation steps, a
 16 x 28 action chunk), batch 64 (the paper's). A step is what ``lerobot-train`` runs: forward,
 backward, gradient clipping, AdamW (the policy's preset), and the EMA update.
 
@@ -27,8 +27,8 @@ Each model is measured in a fresh subprocess, so that no other model's memory is
 
 Run from the repository root (on two shared CPU cores: about 5 minutes for DP-DiT, 2 for each FDP phase):
 
-    .venv/bin/python -m benchmarks.training_memory
-    .venv/bin/python -m benchmarks.training_memory --steps 3 --batch 64
+    .venv/bin/python -m benchmarks.performance.training_memory
+    .venv/bin/python -m benchmarks.performance.training_memory --steps 3 --batch 64
 """
 
 from __future__ import annotations
@@ -49,8 +49,8 @@ import torch
 from lerobot.policies.factory import make_pre_post_processors
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.latency import placeholder_stats
-from benchmarks.speed import SETTINGS, machine, policy_features, random_batch
+from benchmarks.performance.latency import placeholder_stats
+from benchmarks.performance.speed import SETTINGS, machine, policy_features, random_batch
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
@@ -65,8 +65,8 @@ RESULT = "RESULT "  # the prefix of a child's result line
 
 
 def build(name: str, args, workdir: Path) -> FDPPolicy:
-    """The model ``name`` on ``args.device``, float32, configured as ``benchmarks/speed.py`` and
-    ``benchmarks/latency.py`` configure it (paper-sized unless ``--dim``/``--layers``/``--heads``)."""
+    """The model ``name`` on ``args.device``, float32, configured as ``benchmarks/performance/speed.py`` and
+    ``benchmarks/performance/latency.py`` configure it (paper-sized unless ``--dim``/``--layers``/``--heads``)."""
     inputs, outputs = policy_features(SETTING)
     _, joint, prioritised = SETTINGS[SETTING]
     common = {"input_features": inputs, "output_features": outputs, "device": args.device}
@@ -166,11 +166,11 @@ def _rusage_peak_kib() -> int:
 
 
 def run_child(name: str, device: str, args, workdir: Path) -> dict:
-    command = [sys.executable, "-m", "benchmarks.training_memory", "--child", name, "--device", device,
+    command = [sys.executable, "-m", "benchmarks.performance.training_memory", "--child", name, "--device", device,
                "--workdir", str(workdir), "--steps", str(args.steps), "--batch", str(args.batch),
                "--flop-batch", str(args.flop_batch),
                "--dim", str(args.dim), "--layers", str(args.layers), "--heads", str(args.heads)]
-    done = subprocess.run(command, check=False, capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    done = subprocess.run(command, check=False, capture_output=True, text=True, cwd=Path(__file__).parents[2])
     lines = [line for line in done.stdout.splitlines() if line.startswith(RESULT)]
     if done.returncode or not lines:
         raise RuntimeError(f"{name} on {device} failed:\n{done.stderr[-3000:]}")

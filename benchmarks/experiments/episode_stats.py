@@ -6,12 +6,12 @@ and 8 more past 1.0 rad (success is 1.35 rad), and its other terms stay within +
 ``--above 1.5 9.5`` counts the episodes that unlatched the door and those that swung it past 1.0 rad
 at least once:
 
-    .venv/bin/python -m benchmarks.episode_stats benchmarks/results/door-lowdim --above 1.5 9.5
+    .venv/bin/python -m benchmarks.experiments.episode_stats benchmarks/results/door-lowdim --above 1.5 9.5
 
 Arguments are ``eval_info.json`` files or folders searched for them. ``--over-seeds`` merges the runs
 whose paths differ only in their ``seed<N>`` folder into one row of mean ± std over seeds:
 
-    .venv/bin/python -m benchmarks.episode_stats benchmarks/results/door-lowdim-3000 --above 1.5 9.5 --over-seeds
+    .venv/bin/python -m benchmarks.experiments.episode_stats benchmarks/results/door-lowdim-3000 --above 1.5 9.5 --over-seeds
 """
 
 from __future__ import annotations

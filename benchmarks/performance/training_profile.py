@@ -5,7 +5,7 @@ The demo's setting: Adroit Door demonstrations with one 64x64 camera (recorded h
 project's expert if ``--data`` does not exist), batch 32, DiT 128 x 4, ``prop,vision`` for DP-DiT
 and ``prop>vision`` for FDP. Each stage is timed on its own (median over ``--repeats`` steps):
 
-    .venv/bin/python -m benchmarks.training_profile --data runs/profile/door64
+    .venv/bin/python -m benchmarks.performance.training_profile --data runs/profile/door64
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
-from benchmarks.runner import BIN, ENV
+from benchmarks.harness.runner import BIN, ENV
 from lerobot_fdp.policy import FDPConfig
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
@@ -38,7 +38,7 @@ def timed(function) -> tuple[float, object]:
 
 def profile(policy: FDPPolicy, loader, preprocessor, repeats: int) -> dict[str, float]:
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
-    encoders = [policy.base] + ([policy.residual] if policy.residual is not None else [])
+    encoders = [policy.model.base] + ([policy.model.residual] if policy.model.residual is not None else [])
     stages: dict[str, list[float]] = {}
     batches = iter(loader)
     policy.train()
@@ -46,7 +46,7 @@ def profile(policy: FDPPolicy, loader, preprocessor, repeats: int) -> dict[str, 
         seconds = {}
         seconds["data (LeRobotDataset + collate)"], batch = timed(lambda: next(batches))
         seconds["preprocessor"], batch = timed(lambda: preprocessor(batch))
-        observations = policy._observations(batch)
+        observations = policy.prepare_observations(batch)
         seconds["encoders, forward"], _ = timed(lambda: [e.encode(observations) for e in encoders])
         forward, (loss, _) = timed(lambda: policy.forward(batch))
         seconds["denoiser, forward"] = max(forward - seconds["encoders, forward"], 0.0)

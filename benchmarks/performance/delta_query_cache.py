@@ -14,7 +14,7 @@ and the resident memory the reads added:
 - ``cache``: the former column cache, ``torch.stack(view[:][key])`` once per key, then indexed;
 - ``view``: what the module does now, ``torch.stack(view[indices][key])`` per query.
 
-    .venv/bin/python -m benchmarks.delta_query_cache --root runs/delta-query-cache --frames 1000000
+    .venv/bin/python -m benchmarks.performance.delta_query_cache --root runs/delta-query-cache --frames 1000000
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ def main() -> None:
     print(f"dataset: {args.frames} frames at {args.root} ({time.perf_counter() - started:.1f} s to write or check)")
     results = []
     for variant in VARIANTS:
-        command = [sys.executable, "-m", "benchmarks.delta_query_cache", "--root", str(args.root),
+        command = [sys.executable, "-m", "benchmarks.performance.delta_query_cache", "--root", str(args.root),
                    "--samples", str(args.samples), "--variant", variant]
         done = subprocess.run(command, capture_output=True, text=True, timeout=1800, check=True)
         results.append(json.loads(done.stdout.strip().splitlines()[-1]))

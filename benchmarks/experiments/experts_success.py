@@ -1,9 +1,9 @@
 """Success rate of a scripted expert over seeded episodes (no rendering, recorder's seeding).
 
-    python -m benchmarks.experts_success --env adroit --task door --episodes 50 [--seed 0] [-v]
-    python -m benchmarks.experts_success --env metaworld --task all --episodes 20   # all 50 v3 tasks
-    python -m benchmarks.experts_success --env metaworld --task push-v3 --placement wide
-    python -m benchmarks.experts_success --env pusht --task PushT-v0 --episodes 100  # LeRobot's env, 300 steps
+    python -m benchmarks.experiments.experts_success --env adroit --task door --episodes 50 [--seed 0] [-v]
+    python -m benchmarks.experiments.experts_success --env metaworld --task all --episodes 20   # all 50 v3 tasks
+    python -m benchmarks.experiments.experts_success --env metaworld --task push-v3 --placement wide
+    python -m benchmarks.experiments.experts_success --env pusht --task PushT-v0 --episodes 100  # LeRobot's env, 300 steps
 """
 
 from __future__ import annotations

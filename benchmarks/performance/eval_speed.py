@@ -16,7 +16,7 @@ and the cost of building an env with and without the shared benchmark. The check
 trained for a few steps on two recorded demos (its episodes all run to ``--episode-length``, which
 keeps every run the same length); pass ``--checkpoint`` to time another one.
 
-    .venv/bin/python -m benchmarks.eval_speed --root runs/eval-speed
+    .venv/bin/python -m benchmarks.performance.eval_speed --root runs/eval-speed
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks.runner import BIN, ENV, Budget, Runner, Task  # noqa: E402
+from benchmarks.harness.runner import BIN, ENV, Budget, Runner, Task  # noqa: E402
 
 TASK = Task(env="metaworld", name="push-v3", cameras="corner2", image_size=64, episode_length=100)
 

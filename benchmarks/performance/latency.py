@@ -6,7 +6,7 @@ DPM-Solver++ 2, UniPC 4) and precision (float32; int8: ``--policy.inference_quan
 ``Int8Inference`` for FDP, its default ``--policy.int8_scope=base`` keeping the residual float32, and
 ``int8-all`` with the residual in int8 too (FDP only); torch.ao's dynamic int8 of the UNet's Linear
 layers for LeRobot's policy),
-in the two settings of ``benchmarks/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
+in the two settings of ``benchmarks/performance/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
 and two 96x96 cameras). Every (model, sampler, precision) cell is timed once per round, rounds
 interleaved, so machine noise hits all cells alike; p50 and p90 over ``--repeats`` rounds.
 
@@ -19,8 +19,8 @@ so the first column says little about samplers (``tests/test_samplers.py`` measu
 Gaussian noise prediction); the second is int8's numerical effect on these networks. LeRobot's policy takes DPM-Solver++ / UniPC through the same schedulers
 (``lerobot_fdp.policy.samplers``) swapped into its ``noise_scheduler``. Run from the repository root:
 
-    .venv/bin/python -m benchmarks.latency                        # both settings, DiT-S, 7 rounds
-    .venv/bin/python -m benchmarks.latency --settings cameras --models "DP-DiT" "FDP blockwise (conv)"
+    .venv/bin/python -m benchmarks.performance.latency                        # both settings, DiT-S, 7 rounds
+    .venv/bin/python -m benchmarks.performance.latency --settings cameras --models "DP-DiT" "FDP blockwise (conv)"
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_pre_post_processors
 from torch import nn
 
-from benchmarks.speed import ACTION, SETTINGS, machine, policy_features, random_batch
+from benchmarks.performance.speed import ACTION, SETTINGS, machine, policy_features, random_batch
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.quantization import Int8Inference
@@ -72,8 +72,10 @@ class Cell:
         self.name, self.model = name, model
         self.is_fdp = isinstance(model, FDPPolicy)
         if self.is_fdp:
-            scheduler = model.noise_scheduler
-            self.int8 = {"int8": Int8Inference(model, scope="base"), "int8-all": Int8Inference(model, scope="all")}
+            scheduler = model.model.noise_scheduler
+            tag = lambda: model.lifecycle.ema_active  # noqa: E731  as from_pretrained builds it
+            self.int8 = {"int8": Int8Inference(model.model, scope="base", weights_tag=tag),
+                         "int8-all": Int8Inference(model.model, scope="all", weights_tag=tag)}
         else:
             scheduler = model.diffusion.noise_scheduler
             self.float_unet = model.diffusion.unet
@@ -87,9 +89,9 @@ class Cell:
     def select(self, sampler: str, precision: str) -> None:
         steps = SAMPLER_SETTINGS[sampler][1]
         if self.is_fdp:
-            self.model.sampler = self.samplers[sampler]
+            self.model.model.sampler = self.samplers[sampler]
             self.model.config.num_inference_steps = steps
-            self.model._int8 = self.int8.get(precision)
+            self.model.model.int8 = self.int8.get(precision)
         else:
             self.model.diffusion.noise_scheduler = self.samplers[sampler]
             self.model.diffusion.num_inference_steps = steps
@@ -176,7 +178,6 @@ def measure(setting: str, args, workdir: Path) -> str:
         "| p50 / own fp32 DDIM 8 | max abs d to fp32 DDIM 8 | max abs d int8 to fp32 (same sampler) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    names = [cell.name for cell in cells]
     for cell in cells:
         name = cell.name
         for sampler in args.samplers:

@@ -19,7 +19,7 @@ the frames. ``--residual-parts``: also, for FDP, int8 with the residual in int8 
 kept float32 (its action embedding, attention, MLPs, AdaLN modulations, first or last block), to see
 whether a part alone keeps int8's change small.
 
-    .venv/bin/python -m benchmarks.inference_fidelity --checkpoint <fdp .../pretrained_model> \\
+    .venv/bin/python -m benchmarks.performance.inference_fidelity --checkpoint <fdp .../pretrained_model> \\
         --checkpoint <dp-dit .../pretrained_model> --dataset <its dataset root> --frames 21
 """
 
@@ -69,7 +69,7 @@ def residual_scale(policy: FDPPolicy, scale: float):
 @contextmanager
 def multistep_clipping_before(policy: FDPPolicy):
     """The multistep samplers' clipping rule before 2026-12-25: the noise re-derived from the clipped x0."""
-    sampler, step = policy.sampler, policy.sampler.step
+    sampler, step = policy.model.sampler, policy.model.sampler.step
     clip_range, sampler.clip_range = sampler.clip_range, None
 
     def rederived(model_output, timestep, sample, *args, **kwargs):
@@ -86,19 +86,19 @@ def multistep_clipping_before(policy: FDPPolicy):
 
 def x0_outside(policy: FDPPolicy, observation: dict, noise: torch.Tensor) -> float:
     """The share of clean-chunk estimates outside the clip range on DDIM's path for this chunk."""
-    outside, step = [], policy.sampler.step
+    outside, step = [], policy.model.sampler.step
 
     def recording(model_output, timestep, sample, *args, **kwargs):
-        a = policy.sampler.alphas_cumprod[int(timestep)]
+        a = policy.model.sampler.alphas_cumprod[int(timestep)]
         x0 = (sample - (1 - a).sqrt() * model_output) / a.sqrt()
         outside.append(float((x0.abs() > policy.config.clip_sample_range).float().mean()))
         return step(model_output, timestep, sample, *args, **kwargs)
 
-    policy.sampler.step = recording
+    policy.model.sampler.step = recording
     try:
         policy.predict_action_chunk(observation, noise=noise.clone())
     finally:
-        policy.sampler.step = step
+        policy.model.sampler.step = step
     return sum(outside) / len(outside)
 
 
@@ -133,7 +133,7 @@ def measure(checkpoint: Path, dataset_root: Path, count: int, residual_parts: bo
     if residual_parts and policy.config.phase == "residual" and policy.config.composition == "blockwise":
         for part, prefixes in RESIDUAL_PARTS.items():
             parts[part] = load(checkpoint)
-            parts[part]._int8 = Int8Inference(parts[part], scope="all", keep_float=prefixes(policy.config.n_layers))
+            parts[part].model.int8 = Int8Inference(parts[part].model, scope="all", keep_float=prefixes(policy.config.n_layers))
             results[f"int8_all, {part} float32"] = []
     shares, outside = [], []
     for i, observation in enumerate(observations):
@@ -154,7 +154,7 @@ def measure(checkpoint: Path, dataset_root: Path, count: int, residual_parts: bo
         if policy.config.phase != "base":
             with residual_scale(policy, 0.0):
                 results["residual"].append(policy.predict_action_chunk(observation, noise=noise.clone()) - chunk)
-            influence = chunk_influence(policy, policy._observations(observation, inference=True), noise, {})
+            influence = chunk_influence(policy, policy.prepare_observations(observation, inference=True), noise, {})
             shares.append(influence["eps_residual"] / influence["eps_base"])
     row = {name: summary(values) for name, values in results.items() if values}
     row["x0_outside"] = sum(outside) / len(outside)

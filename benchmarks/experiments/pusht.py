@@ -9,7 +9,7 @@ position), every policy trains with ``lerobot-train`` under one budget (the runn
 the per-episode paired bootstrap, on success and on the episode's maximum reward (LeRobot's
 ``avg_max_reward``: coverage / 0.95, clipped at 1). Resumable: finished steps are reused.
 
-    .venv/bin/python -m benchmarks.pusht --root runs/pusht --jobs 2
+    .venv/bin/python -m benchmarks.experiments.pusht --root runs/pusht --jobs 2
 
 ``--demos``, ``--steps`` and ``--episodes`` change the registered plan's numbers for a smoke run only.
 """
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bootstrap import format_interval, paired_episodes
-from benchmarks.runner import LABELS, Budget, Runner, Task
+from benchmarks.harness.bootstrap import format_interval, paired_episodes
+from benchmarks.harness.runner import LABELS, Budget, Runner, Task
 
 TASK = Task("pusht", "PushT-v0", priorities=("prop>vision",))
 PRIORITY = "prop>vision"
@@ -67,7 +67,7 @@ def expert_on_test_episodes(root: Path, episodes: int) -> dict:
     out = root / "expert-test.json"
     if out.is_file():
         return json.loads(out.read_text())
-    from benchmarks.experts_success import make_env, run_episodes
+    from benchmarks.experiments.experts_success import make_env, run_episodes
     from lerobot_fdp.experts import make_expert
 
     outcomes = run_episodes(make_env("pusht", TASK.name), make_expert("pusht", TASK.name),

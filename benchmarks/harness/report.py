@@ -1,12 +1,12 @@
 """The evidence benchmark's results as published: success over seeds per setting, the paired
-differences against DP-DiT with their bootstrap intervals (``benchmarks.bootstrap``), the markdown
+differences against DP-DiT with their bootstrap intervals (``benchmarks.harness.bootstrap``), the markdown
 tables and the plot (``results.md`` and ``results.png`` beside each ``results.json`` under
 ``benchmarks/results/``).
 
-Used by ``benchmarks/evidence.py``, which rewrites both after every evaluation; to rewrite them from
+Used by ``benchmarks/experiments/evidence.py``, which rewrites both after every evaluation; to rewrite them from
 the rows on disk alone (after a change to the report, or with runners stopped)::
 
-    python -m benchmarks.report benchmarks/results/push-v3-vision-narrow benchmarks/results/push-v3-vision-wide
+    python -m benchmarks.harness.report benchmarks/results/push-v3-vision-narrow benchmarks/results/push-v3-vision-wide
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
-from benchmarks.bootstrap import format_interval, format_per_seed, format_points, paired_difference
-from benchmarks.runner import LABELS, root_lock
+from benchmarks.harness.bootstrap import format_interval, format_per_seed, format_points, paired_difference
+from benchmarks.harness.runner import LABELS, root_lock
 from lerobot_fdp.envs.specs import SHIFTS
 
 
@@ -189,7 +189,7 @@ def write_report(root: Path, results: list[dict]) -> None:
     comparisons = paired(results)
     if comparisons:
         text += ("\nPaired per-seed differences against DP-DiT (same seeds, same evaluation episodes), with "
-                 "a bootstrap 95% interval over seeds and episodes (`benchmarks/bootstrap.py`):\n\n")
+                 "a bootstrap 95% interval over seeds and episodes (`benchmarks/harness/bootstrap.py`):\n\n")
         text += paired_table(comparisons) + "\n"
     (root / "results.md").write_text(text)
     plot(summary, root / "results.png", learning_curves(results))

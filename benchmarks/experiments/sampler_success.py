@@ -1,17 +1,17 @@
 """E3 (pre-registered in BENCHMARKS.md): does a faster inference setting keep a policy's success?
 
 For each checkpoint of FDP blockwise ``prop>vision`` and DP-DiT (task ``demo``: the last ones of a
-``./demo.sh`` root; task ``e1-narrow-seed0``: the validation-selected ones of a ``benchmarks.evidence`` root
+``./demo.sh`` root; task ``e1-narrow-seed0``: the validation-selected ones of a ``benchmarks.experiments.evidence`` root
 holding E1 ``narrow`` seed 0), each setting of the plan (float32 DDIM 8 the reference; DDIM 8 int8, DPM-Solver++ 4 fp32 and int8, UniPC 4 int8, DPM-Solver++ 2
 int8) is evaluated with ``lerobot-eval`` on the same 50 test episodes (env seeds from 1000, the default
-scene). Each setting against the reference: the project's bootstrap (``benchmarks/bootstrap.py``; one
+scene). Each setting against the reference: the project's bootstrap (``benchmarks/harness/bootstrap.py``; one
 training seed, so each cell's episodes are resampled) and the plan's rule: it keeps success when its
 interval includes 0 and its lower end is above -10 points. Beside it, the amendment's secondary
 statistic: the per-episode paired bootstrap (``paired_episodes``) over the same episodes. Resumable:
 finished evaluations are reused.
 
-    .venv/bin/python -m benchmarks.sampler_success --task demo --root runs/demo --out runs/e3-demo
-    .venv/bin/python -m benchmarks.sampler_success --task e1-narrow-seed0 --root runs/e1-narrow-seed0 --out runs/e3-e1
+    .venv/bin/python -m benchmarks.experiments.sampler_success --task demo --root runs/demo --out runs/e3-demo
+    .venv/bin/python -m benchmarks.experiments.sampler_success --task e1-narrow-seed0 --root runs/e1-narrow-seed0 --out runs/e3-e1
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import argparse
 import json
 from pathlib import Path
 
-from benchmarks.bootstrap import paired_difference, paired_episodes
-from benchmarks.runner import Budget, Runner, Task
+from benchmarks.harness.bootstrap import paired_difference, paired_episodes
+from benchmarks.harness.runner import Budget, Runner, Task
 
 # The two tasks of the plan: how each was trained (``./demo.sh``'s episodes are 200 steps; E1 keeps
 # Metaworld's 500) and which checkpoint is tested (the demo's last one; E1's validation-selected one).
@@ -57,7 +57,7 @@ def checkpoint_of(task: str, root: Path, folder: str) -> Path:
         if not checkpoints:
             raise FileNotFoundError(f"no checkpoint under {run}: run ./demo.sh --root {root} first")
         return checkpoints[-1]  # the demo tests its last checkpoint
-    selection = run / "selection.json"  # E1's rule, applied by benchmarks.evidence
+    selection = run / "selection.json"  # E1's rule, applied by benchmarks.experiments.evidence
     if not selection.is_file():
         raise FileNotFoundError(f"no {selection}: run E1's command for narrow seed 0 with --root {root} first")
     return run / "checkpoints" / json.loads(selection.read_text())["chosen"] / "pretrained_model"
@@ -67,7 +67,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", choices=TASKS, default="demo")
     parser.add_argument("--root", type=Path, required=True,
-                        help="a ./demo.sh --root folder (demo) or a benchmarks.evidence --root (e1-narrow-seed0)")
+                        help="a ./demo.sh --root folder (demo) or a benchmarks.experiments.evidence --root (e1-narrow-seed0)")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()

@@ -14,9 +14,9 @@ training step's memory (CUDA: peak allocated; CPU: weights, gradients, AdamW sta
 autograd saves, counted once per storage). ``--compile`` adds DP-DiT and FDP block-wise with
 ``--policy.compile_model=true`` rows and prints their compile time. Run from the repository root:
 
-    .venv/bin/python -m benchmarks.speed                       # both settings, paper-sized DiT-S
-    .venv/bin/python -m benchmarks.speed --settings lowdim --compile
-    .venv/bin/python -m benchmarks.speed --device cuda         # on a GPU
+    .venv/bin/python -m benchmarks.performance.speed                       # both settings, paper-sized DiT-S
+    .venv/bin/python -m benchmarks.performance.speed --settings lowdim --compile
+    .venv/bin/python -m benchmarks.performance.speed --device cuda         # on a GPU
 
 Latencies are medians over ``--repeats`` (batch 1) and throughputs over ``--train-repeats``; models
 are measured interleaved so that machine noise hits all of them alike.

@@ -3,8 +3,8 @@
 on Adroit Door demonstrations recorded by the project's expert. Prints both loss curves' last
 points and their ratio, and plots them.
 
-    .venv/bin/python -m benchmarks.precision --root runs/precision          # ~10 min on 2 CPU cores
-    .venv/bin/python -m benchmarks.precision --root runs/precision --device cuda --steps 5000
+    .venv/bin/python -m benchmarks.performance.precision --root runs/precision          # ~10 min on 2 CPU cores
+    .venv/bin/python -m benchmarks.performance.precision --root runs/precision --device cuda --steps 5000
 
 On CPUs without AMX or AVX-512-BF16 bfloat16 is emulated, so the bf16 run is slower there; the
 question here is only whether its loss tracks float32's.
@@ -17,7 +17,7 @@ import re
 import subprocess
 from pathlib import Path
 
-from benchmarks.runner import BIN, ENV
+from benchmarks.harness.runner import BIN, ENV
 
 LOSS = re.compile(r"step:(\d+)\S* .*?loss:([0-9.]+)")
 

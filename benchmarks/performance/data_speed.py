@@ -12,7 +12,7 @@ placement, one 64x64 camera, ``--demos`` recorded demonstrations, FDP's delta ti
 thread) for ``--steps`` steps (``--train-repeats`` runs each): its wall time, LeRobot's own ``data_s`` and
 ``updt_s`` per step, and whether the trained weights are the same bit for bit.
 
-    .venv/bin/python -m benchmarks.data_speed --root runs/data-speed
+    .venv/bin/python -m benchmarks.performance.data_speed --root runs/data-speed
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import runner as runner_module  # noqa: E402
-from benchmarks.runner import Budget, Runner, Task  # noqa: E402
+from benchmarks.harness import runner as runner_module  # noqa: E402
+from benchmarks.harness.runner import Budget, Runner, Task  # noqa: E402
 from lerobot_fdp.datasets import delta_query  # noqa: E402
 
 TASK = Task(env="metaworld", name="push-v3", cameras="corner2", image_size=64, placement="wide")

@@ -6,7 +6,7 @@ position (``lerobot_fdp/policy/draws.py``). The baseline is the per-sample loop 
 (a ``torch.Generator`` seeded through numpy's SeedSequence for each sample). In one run, alternating the
 two, median of ``--repeats`` calls, at each ``--batch-sizes``; horizon 16, 8-dimensional actions.
 
-    .venv/bin/python -m benchmarks.draws_speed
+    .venv/bin/python -m benchmarks.performance.draws_speed
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The pre-registration (BENCHMARKS.md, "Pre-registration") names what E1 and E2 test and how a claim is
 judged: per training seed, the difference in success points between two policies tested on the same
-50 episodes; a hierarchical bootstrap 95% interval (``benchmarks.bootstrap.paired_difference``); a
+50 episodes; a hierarchical bootstrap 95% interval (``benchmarks.harness.bootstrap.paired_difference``); a
 claim **holds** when the interval excludes 0 in the paper's direction, **fails** when it excludes 0
 the other way, and **cannot be told apart at this scale** otherwise, the paper's size of gap (where
 it gives one) then said to be inside, above or below the interval.
@@ -21,9 +21,9 @@ low-data results):
 Every shift of every comparison is printed, whether or not it was the pre-registered headline; a
 claim is judged on the roots given (E1: ``--narrow`` and ``--wide``; E2: ``--lowdim``)::
 
-    python -m benchmarks.claims --narrow benchmarks/results/push-v3-vision-narrow \\
+    python -m benchmarks.harness.claims --narrow benchmarks/results/push-v3-vision-narrow \\
         --wide benchmarks/results/push-v3-vision-wide
-    python -m benchmarks.claims --lowdim benchmarks/results/push-v3-lowdim-plateau
+    python -m benchmarks.harness.claims --lowdim benchmarks/results/push-v3-lowdim-plateau
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from benchmarks.bootstrap import format_interval, format_per_seed, format_points, paired_difference, verdict
+from benchmarks.harness.bootstrap import format_interval, format_per_seed, format_points, paired_difference, verdict
 
 SHIFTED = ("color", "distractor", "occlusion")
 ALL_SHIFTS = ("none", *SHIFTED)
