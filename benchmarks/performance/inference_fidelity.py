@@ -38,6 +38,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot_fdp.policy.influence import chunk_influence
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.quantization import Int8Inference
+from lerobot_fdp.policy.samplers import implied_eps, predicted_x0
 
 # --residual-parts: {part: prefixes of the residual's Linear names kept float32}, given its layer count
 RESIDUAL_PARTS = {
@@ -74,8 +75,8 @@ def multistep_clipping_before(policy: FDPPolicy):
 
     def rederived(model_output, timestep, sample, *args, **kwargs):
         a = sampler.alphas_cumprod[int(timestep)]
-        x0 = ((sample - (1 - a).sqrt() * model_output) / a.sqrt()).clamp(-clip_range, clip_range)
-        return step((sample - a.sqrt() * x0) / (1 - a).sqrt(), timestep, sample, *args, **kwargs)
+        x0 = predicted_x0(model_output, sample, a).clamp(-clip_range, clip_range)
+        return step(implied_eps(x0, sample, a), timestep, sample, *args, **kwargs)
 
     sampler.step = rederived
     try:
@@ -90,7 +91,7 @@ def x0_outside(policy: FDPPolicy, observation: dict, noise: torch.Tensor) -> flo
 
     def recording(model_output, timestep, sample, *args, **kwargs):
         a = policy.model.sampler.alphas_cumprod[int(timestep)]
-        x0 = (sample - (1 - a).sqrt() * model_output) / a.sqrt()
+        x0 = predicted_x0(model_output, sample, a)
         outside.append(float((x0.abs() > policy.config.clip_sample_range).float().mean()))
         return step(model_output, timestep, sample, *args, **kwargs)
 
