@@ -29,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from lerobot_fdp.envs.cues import ActionCue
 from lerobot_fdp.envs.rendering import CameraSpec, FastCameraRenderer
 from lerobot_fdp.envs.shifts import SceneInfo, make_shift, non_robot_geoms
 from lerobot_fdp.envs.specs import check_choice, placement_scale
@@ -68,6 +69,8 @@ class FDPSimEnv(gym.Env):
         render_size: int = 128,
         placement: str | float = "default",
         render_camera: str | None = None,
+        cue: str = "none",
+        cue_size: float = 0.25,
     ):
         super().__init__()
         self.task = check_choice(self.task_label, self.default_task if task is None else task, self.tasks)
@@ -101,6 +104,7 @@ class FDPSimEnv(gym.Env):
         self._video_is_observed = self.render_camera in self.cameras and image_height == image_width == render_size
         self._observed: dict[str, np.ndarray] = {}  # the last observation's frames
         self.shift = make_shift(shift, shift_severity, SceneInfo(non_robot_geoms(self.model), self.table_region))
+        self.cue = ActionCue(cue, cue_size)  # drawn on every frame before a shift edits it (cues.py)
         self.observation_space, self.action_space = self._spaces(image_height, image_width)
         self._t = 0
 
@@ -148,7 +152,7 @@ class FDPSimEnv(gym.Env):
     # -- observations ---------------------------------------------------------------------------
     def _render_camera(self, renderer: FastCameraRenderer, camera: str) -> np.ndarray:
         image = renderer.render(self.data, camera, self.shift.edit_scene)
-        return self.shift.edit_image(self._upright(image, camera), camera)
+        return self.shift.edit_image(self.cue.draw(self._upright(image, camera)), camera)
 
     def _observation(self, flat: np.ndarray) -> dict:
         agent_pos, env_state = self._split(flat)
@@ -163,6 +167,7 @@ class FDPSimEnv(gym.Env):
         super().reset(seed=seed)
         flat = self._reset_inner(seed)
         self.shift.reset(seed)
+        self.cue.reset(seed)
         self._t = 0
         return self._observation(flat), {"is_success": False}
 
@@ -170,6 +175,7 @@ class FDPSimEnv(gym.Env):
         flat, reward, success = self._step_inner(action)
         self._t += 1
         self.shift.step()
+        self.cue.executed(action)
         terminated = success and self.terminate_on_success
         truncated = self._t >= self._max_episode_steps
         info = {"is_success": success}

@@ -8,12 +8,14 @@ Features (env-side keys -> LeRobot keys):
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_fdp.envs.cues import check_cue
 from lerobot_fdp.envs.mujoco_gl import choose_mujoco_gl
 from lerobot_fdp.envs.specs import (
     ADROIT_CAMERA_NAMES,
@@ -55,9 +57,18 @@ class _FDPSimEnvConfig(EnvConfig):
     # the videos show the policy's own frames, rendered once instead of twice a step.
     render_camera: str = ""
     placement: str = "default"
+    # A cue in the cameras that the demonstrations make predictive (E5; lerobot_fdp.envs.cues):
+    # none|as_trained|neutral|flipped|random, its side a fraction of the frame's.
+    cue: str = "none"
+    cue_size: float = 0.25
 
     def _finish(self, n_robot: int, n_env: int, action_dim: int, valid_cameras) -> None:
         check_choice("shift", self.shift, SHIFTS)
+        check_cue(self.cue, self.cue_size)
+        if self.cue != "none":  # any condition may be evaluated on any checkpoint (E5's test): say which
+            logging.getLogger(__name__).info(
+                "FDP env: the cameras show the %r cue (--env.cue, size %.2f; lerobot_fdp.envs.cues); a checkpoint's "
+                "training cue is in its dataset's meta/recording.json.", self.cue, self.cue_size)
         placement_scale(self.placement)
         if self.shift_severity < 0:
             raise ValueError(f"shift_severity must be >= 0, got {self.shift_severity}")
@@ -95,6 +106,8 @@ class _FDPSimEnvConfig(EnvConfig):
             "render_size": self.render_size,
             "render_camera": self.render_camera or None,
             "placement": self.placement,
+            "cue": self.cue,
+            "cue_size": self.cue_size,
         }
 
 

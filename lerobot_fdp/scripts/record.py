@@ -4,13 +4,13 @@ Example::
 
     lerobot-fdp-record --env metaworld --task push-v3 --episodes 50 --cameras corner2 \\
         --image-size 96 --output data/push [--repo-id local/push] [--seed 0] \\
-        [--shift none --shift-severity 1.0] [--placement default]
+        [--shift none --shift-severity 1.0] [--placement default] [--cue none --cue-size 0.25]
 
 Episodes use seeds ``seed, seed+1, ...`` (default 0; ``lerobot-eval`` starts at 1000, so the default
 demos never share an initial state with evaluation). Only successful episodes are written; the
 expert's success rate is printed. Features: ``observation.state``, ``observation.environment_state``,
 ``observation.images.<cam>`` (dtype ``image``, stored in parquet), ``action``; plus the task string.
-How it was recorded (env, task, seeds, placement, shift, cameras, expert noise) is written to
+How it was recorded (env, task, seeds, placement, shift, cue, cameras, expert noise) is written to
 ``meta/recording.json`` beside LeRobot's own metadata; ``lerobot-eval --env.placement=...`` applies the
 same placement range.
 Bad input (unknown env/task/camera/shift, an existing output folder) fails before anything is written.
@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_fdp.envs.cues import CUES, check_cue
 from lerobot_fdp.envs.mujoco_gl import choose_mujoco_gl
 from lerobot_fdp.envs.specs import (
     ADROIT_CAMERA_NAMES,
@@ -76,6 +77,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--placement", default="default",
         help=f"object/goal placement range: {'|'.join(PLACEMENTS)} or a factor of the suite's range",
     )
+    p.add_argument("--cue", default="none", help=f"a cue in the cameras (E5; lerobot_fdp.envs.cues): {'|'.join(CUES)}")
+    p.add_argument("--cue-size", type=float, default=0.25, help="the cue's side, a fraction of the frame's")
     p.add_argument("--noise", type=float, default=None, help="expert action-noise std (default: the expert's)")
     p.add_argument("--max-steps", type=int, default=0, help="episode length (0: the suite's default)")
     return p.parse_args(argv)
@@ -92,6 +95,9 @@ def validate(args: argparse.Namespace) -> list[str]:
     check_choice("shift", args.shift, SHIFTS)
     if args.shift_severity < 0:
         raise ValueError(f"--shift-severity must be >= 0, got {args.shift_severity}")
+    check_cue(args.cue, args.cue_size)
+    if args.cue != "none" and not cams:
+        raise ValueError(f"--cue={args.cue} draws in the cameras; give --cameras")
     try:
         scale = placement_scale(args.placement)
     except ValueError as err:
@@ -116,7 +122,7 @@ def build_env(args: argparse.Namespace, cams: list[str]):
     kwargs = dict(
         task=args.task, cameras=tuple(cams), image_height=args.image_size, image_width=args.image_size,
         terminate_on_success=True, shift=args.shift, shift_severity=args.shift_severity,
-        placement=args.placement,
+        placement=args.placement, cue=args.cue, cue_size=args.cue_size,
     )
     max_steps = args.max_steps or SUITES[args.env][3]
     if args.env == "adroit":
@@ -211,7 +217,7 @@ def record(args: argparse.Namespace) -> dict:
 
 def write_recording_info(args: argparse.Namespace, cams: list[str], n_success: int, n_rollouts: int) -> None:
     """``meta/recording.json``: what the demonstrations were recorded under, so that evaluation can
-    match it (``--env.placement``, ``--env.image_size``, ``--env.cameras``)."""
+    match it (``--env.placement``, ``--env.image_size``, ``--env.cameras``, ``--env.cue``)."""
     info = {
         "env": args.env,
         "task": args.task,
@@ -222,6 +228,8 @@ def write_recording_info(args: argparse.Namespace, cams: list[str], n_success: i
         "placement_scale": placement_scale(args.placement),
         "shift": args.shift,
         "shift_severity": args.shift_severity,
+        "cue": args.cue,
+        "cue_size": args.cue_size,
         "cameras": cams,
         "image_size": args.image_size,
         "expert_noise": args.noise,
@@ -239,7 +247,7 @@ def record_pusht(args: argparse.Namespace) -> dict:
     from lerobot_fdp.experts import make_expert
 
     defaults = parse_args(["--output", args.output])
-    for name in ("cameras", "shift", "placement", "image_size"):
+    for name in ("cameras", "shift", "placement", "image_size", "cue"):
         if getattr(args, name) != getattr(defaults, name):
             raise ValueError(f"--{name.replace('_', '-')} is not available with --env pusht (LeRobot's env has one "
                              f"96x96 camera); got {getattr(args, name)!r}")
