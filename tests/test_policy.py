@@ -356,3 +356,17 @@ def test_paper_sized_parameter_counts():
     assert 25 < millions(base) < 40  # paper: ~30M prop base
     assert 45 < millions(conv) < 65  # paper: ~55M
     assert 250 < millions(linear) < 330  # paper: ~290M
+
+
+def test_a_deep_copy_trains_and_averages_its_own_parameters():
+    """``copy.deepcopy(policy)`` (a target network, a second run): its optimizer parameters and its EMA
+    are its own, never the original's."""
+    import copy
+
+    policy = FDPPolicy(tiny_config(priority="prop>vision,env-state"))
+    clone = copy.deepcopy(policy)
+    own = {id(p) for p in clone.model.parameters() if p.requires_grad}
+    assert {id(p) for p in clone.get_optim_params()} == own
+    assert own.isdisjoint(id(p) for p in policy.get_optim_params())
+    clone.update()
+    assert clone.lifecycle.ema is not None and policy.lifecycle.ema is None

@@ -73,9 +73,9 @@ class Cell:
         self.is_fdp = isinstance(model, FDPPolicy)
         if self.is_fdp:
             scheduler = model.model.noise_scheduler
-            tag = lambda: model.lifecycle.ema_active  # noqa: E731  as from_pretrained builds it
-            self.int8 = {"int8": Int8Inference(model.model, scope="base", weights_tag=tag),
-                         "int8-all": Int8Inference(model.model, scope="all", weights_tag=tag)}
+            # as from_pretrained builds it for --policy.inference_quantization=int8
+            self.int8 = {scope: Int8Inference(model.model, scope=name, swaps=model.lifecycle)
+                         for scope, name in (("int8", "base"), ("int8-all", "all"))}
         else:
             scheduler = model.diffusion.noise_scheduler
             self.float_unet = model.diffusion.unet

@@ -65,10 +65,7 @@ class FDPPolicy(PreTrainedPolicy):
         self.register_state_dict_post_hook(_checkpoint_keys)  # the checkpoint's keys (see NETWORKS)
         self.register_load_state_dict_pre_hook(_model_keys)
         self.register_load_state_dict_post_hook(_reported_keys)
-        self.lifecycle = TrainingLifecycle(
-            lambda: [(name, p) for name, p in self.model.named_parameters() if p.requires_grad],
-            config.use_ema, config.ema_decay, config.ema_power,
-        )
+        self.lifecycle = TrainingLifecycle(self.model, config.use_ema, config.ema_decay, config.ema_power)
         self._saving_for_hub = False
         self.input_keys = config.used_keys
         self._priority = config.resolved_priority  # parsed once, not per chunk
@@ -433,7 +430,7 @@ class FDPPolicy(PreTrainedPolicy):
                 )
         inference = not training_state and kwargs.get("dataset_stats") is None
         if policy.config.inference_quantization == "int8" and inference:
-            policy.model.int8 = Int8Inference(policy.model, weights_tag=lambda: policy.lifecycle.ema_active)
+            policy.model.int8 = Int8Inference(policy.model, swaps=policy.lifecycle)
         return policy
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):

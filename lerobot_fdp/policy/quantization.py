@@ -114,14 +114,13 @@ class Int8Inference:
     cannot run int8."""
 
     def __init__(self, policy: nn.Module, scope: str | None = None, keep_float: tuple[str, ...] = (),
-                 weights_tag=None):
+                 swaps=None):
         """``policy``: the module holding the denoising networks (``FDPModel``: ``base``, ``residual``,
         ...), with its ``config``. ``scope``: ``--policy.int8_scope`` (None: the config's).
         ``keep_float``: prefixes of qualified Linear names also kept float32 (a measurement's knob:
-        ``benchmarks.inference_fidelity``). ``weights_tag``: a callable telling which weights a swap
-        through ``.data`` put in, which the tensors' versions do not show (the EMA's
-        ``TrainingLifecycle.ema_active``)."""
-        self._weights_tag = weights_tag or (lambda: None)
+        ``benchmarks.inference_fidelity``). ``swaps``: what swaps weights in through ``.data``, which the
+        tensors' versions do not show, with its ``ema_active`` (the policy's ``TrainingLifecycle``)."""
+        self._swaps = swaps
         device = next(policy.parameters()).device
         check_int8_settings(str(device), policy.config.dtype, policy.config.compile_model)
         check_int8_kernels()
@@ -142,7 +141,7 @@ class Int8Inference:
         """What identifies the float32 weights: each tensor's storage and in-place version, and which of
         the EMA or the trained weights are in (diffusers' EMA swaps them through ``.data``)."""
         tensors = [t for linear in linears.values() for t in (linear.weight, linear.bias) if t is not None]
-        return self._weights_tag(), tuple((t.data_ptr(), t._version) for t in tensors)
+        return getattr(self._swaps, "ema_active", None), tuple((t.data_ptr(), t._version) for t in tensors)
 
     @staticmethod
     def _check_on_cpu(linears: dict[str, nn.Linear]) -> None:

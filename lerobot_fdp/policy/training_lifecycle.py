@@ -15,7 +15,6 @@ multi-process run ends: ``process_group``), and saves and restores the training 
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -35,13 +34,13 @@ TRAINING_STATE_FORMAT = "1"
 class TrainingLifecycle:
     """The EMA of the trainable parameters, the training step and the draw seed of one policy.
 
-    ``trainable``: returns ``[(name, parameter)]`` of the parameters the optimizer trains, names as in
-    the checkpoint (``residual.blocks.0...``); read at each use, so freezing after construction counts.
+    ``model``: the module whose parameters with ``requires_grad`` the optimizer trains, named as in the
+    checkpoint (``residual.blocks.0...``: ``FDPModel``); read at each use, so freezing after
+    construction counts (and a deep copy of the policy keeps its own).
     """
 
-    def __init__(self, trainable: Callable[[], list[tuple[str, nn.Parameter]]], use_ema: bool, ema_decay: float,
-                 ema_power: float):
-        self._trainable = trainable
+    def __init__(self, model: nn.Module, use_ema: bool, ema_decay: float, ema_power: float):
+        self.model = model
         self.use_ema, self.ema_decay, self.ema_power = use_ema, ema_decay, ema_power
         self.ema: EMAModel | None = None
         self.ema_active = False  # the EMA weights are in the parameters (the raw ones stored in the EMA)
@@ -50,6 +49,9 @@ class TrainingLifecycle:
         # every process), read without consuming the global RNG.
         self.draw_seed = torch.initial_seed()
         self.validation = ValidationLoss()  # lerobot-train's held-out loss rounds
+
+    def _trainable(self) -> list[tuple[str, nn.Parameter]]:
+        return [(name, p) for name, p in self.model.named_parameters() if p.requires_grad]
 
     @property
     def parameters(self) -> list[nn.Parameter]:
