@@ -118,7 +118,7 @@ class Int8Inference:
         """``policy``: the module holding the denoising networks (``FDPModel``: ``base``, ``residual``,
         ...), with its ``config``. ``scope``: ``--policy.int8_scope`` (None: the config's).
         ``keep_float``: prefixes of qualified Linear names also kept float32 (a measurement's knob:
-        ``benchmarks.inference_fidelity``). ``swaps``: what swaps weights in through ``.data``, which the
+        ``benchmarks.performance.inference_fidelity``). ``swaps``: what swaps weights in through ``.data``, which the
         tensors' versions do not show, with its ``ema_active`` (the policy's ``TrainingLifecycle``)."""
         self._swaps = swaps
         device = next(policy.parameters()).device
