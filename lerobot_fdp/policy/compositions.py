@@ -149,7 +149,8 @@ class OutputSum(Composition):
         self.weighted_levels = levels
 
     def level(self, features, action_dim, config):
-        return ConditionalDiT(features, action_dim, config, final_layer_init=self.final_layer_init or config.final_layer_init)
+        final_layer_init = self.final_layer_init or config.final_layer_init
+        return ConditionalDiT(features, action_dim, config, final_layer_init=final_layer_init)
 
     def context(self, model, observations):
         return model.base.encode(observations), tuple(level.encode(observations) for level in model.residual_levels)
@@ -168,8 +169,8 @@ class OutputSum(Composition):
     def modulations(self, model, context, steps):
         base_cond, level_contexts = context
         base = per_step_modulations(model.base.dit, base_cond, steps)
-        per_level = [per_step_modulations(level.dit, c, steps) for level, c in zip(model.residual_levels, level_contexts,
-                                                                                     strict=True)]
+        levels = zip(model.residual_levels, level_contexts, strict=True)
+        per_level = [per_step_modulations(level.dit, c, steps) for level, c in levels]
         return [{"base": b, "residual": list(r)} for b, r in zip(base, zip(*per_level, strict=True), strict=True)]
 
 

@@ -130,7 +130,8 @@ class FDPPolicy(PreTrainedPolicy):
         else:  # lerobot-train's held-out evaluation (--dataset.eval_split): the same draws every round
             observations = self.prepare_observations(batch)
             _check_finite({ACTION: actions})
-            noise, timesteps, uniforms = validation_draws(actions, steps, keys, batch_index=lifecycle.validation.batches)
+            batch_index = lifecycle.validation.batches
+            noise, timesteps, uniforms = validation_draws(actions, steps, keys, batch_index=batch_index)
         loss = self.model.loss(actions, observations, noise, timesteps, uniforms)  # (B,)
         if not self.training:
             lifecycle.validation.add(loss, keys)
@@ -187,7 +188,8 @@ class FDPPolicy(PreTrainedPolicy):
         self._queues = populate_queues(self._queues, batch)
         if self.chunk_due:
             window = self.observation_window()
-            self._queues[ACTION].extend(self._chunk(self.prepare_observations(window, inference=True), noise).transpose(0, 1))
+            chunk = self._chunk(self.prepare_observations(window, inference=True), noise)  # (B, n_action_steps, A)
+            self._queues[ACTION].extend(chunk.transpose(0, 1))
         return self._queues[ACTION].popleft()
 
     # --- what the tools read (lerobot-fdp-inspect, influence, int8) -------------------------
