@@ -285,3 +285,15 @@ def test_fine_tuning_a_residual_checkpoint_through_policy_path_fails_before_trai
     monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--config_path={tmp_path / 'fdp'}", "--resume=true"])
     resumed = make_policy(cfg.policy, ds_meta=dataset.meta)  # a resume keeps the saved statistics: allowed
     assert resumed.config.phase == "residual"
+
+
+def test_every_state_dict_key_is_an_attribute_path_of_the_policy(tmp_path):
+    """The checkpoint's keys (``base.``, ``residual.``, ...) name the policy's own tensors as attribute
+    paths, as torch's distributed-checkpoint API (LeRobot main's save of a sharded policy) walks them."""
+    import functools
+
+    FDPPolicy(tiny_config(priority="prop>vision")).save_pretrained(tmp_path / "base")
+    policy = FDPPolicy(tiny_config(priority="prop>vision", phase="residual", base_path=str(tmp_path / "base")))
+    state = policy.state_dict(keep_vars=True)
+    assert {key.split(".")[0] for key in state} == {"base", "residual", "constant_frames"}
+    assert all(functools.reduce(getattr, key.split("."), policy) is tensor for key, tensor in state.items())

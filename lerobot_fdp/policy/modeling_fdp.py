@@ -91,6 +91,13 @@ class FDPPolicy(PreTrainedPolicy):
             self._eval_crop = transforms.CenterCrop(config.crop_shape)
         self.reset()
 
+    # The checkpoint's top-level names, resolvable as attributes: every state-dict key is an attribute
+    # path of the policy, as torch's tools assume (DCP's get_model_state_dict, which LeRobot after 0.6.1
+    # calls on a sharded policy, walks the keys with getattr).
+    base = property(lambda self: self.model.base, doc="``model.base`` (the checkpoint's ``base.``).")
+    frozen_residuals = property(lambda self: self.model.frozen_residuals, doc="``model.frozen_residuals``.")
+    residual = property(lambda self: self.model.residual, doc="``model.residual``.")
+
     # --- LeRobot policy API -----------------------------------------------------------------
 
     def get_optim_params(self) -> list[torch.nn.Parameter]:
