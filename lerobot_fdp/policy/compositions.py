@@ -137,23 +137,29 @@ class ClassifierFreeGuidance(Composition):
         return model.base(x, t, model.base.encode(observations, self.drop(x.shape[0], x.device, uniforms)))
 
 
-class OutputSum(Composition):
-    """``eps_theta + scale * sum_l eps_phi_l``, each level a full-conditional DiT whose final layer
-    starts at zero, so that the composition starts as the base."""
+class ResidualLevels(Composition):
+    """What the residual compositions share: one network per level on top of the base, each encoding
+    the observations once per chunk, each weighted per sample (``weight``)."""
 
     reads_deprioritized = True
-    scale = 1.0
-    final_layer_init: str | None = "zero"
 
     def __init__(self, levels: int):
         self.weighted_levels = levels
 
+    def context(self, model, observations):
+        return model.base.encode(observations), tuple(level.encode(observations) for level in model.residual_levels)
+
+
+class OutputSum(ResidualLevels):
+    """``eps_theta + scale * sum_l eps_phi_l``, each level a full-conditional DiT whose final layer
+    starts at zero, so that the composition starts as the base."""
+
+    scale = 1.0
+    final_layer_init: str | None = "zero"
+
     def level(self, features, action_dim, config):
         final_layer_init = self.final_layer_init or config.final_layer_init
         return ConditionalDiT(features, action_dim, config, final_layer_init=final_layer_init)
-
-    def context(self, model, observations):
-        return model.base.encode(observations), tuple(level.encode(observations) for level in model.residual_levels)
 
     def noise(self, model, x, t, context, modulations=None, weight=None):
         base_cond, level_contexts = context
@@ -192,7 +198,7 @@ class PoCo(OutputSum):
         return model.residual(x, t, model.residual.encode(observations))
 
 
-class Blockwise(OutputSum):
+class Blockwise(ResidualLevels):
     """The base's blocks each add the sum of the levels' block outputs (zero layers: the composition
     starts as the base). A level reads the noisy actions, so its modulations are computed each step."""
 
@@ -224,9 +230,6 @@ class Blockwise(OutputSum):
             block_residuals = outputs
         base_mod = modulations["base"] if modulations else None
         return model.base(x, t, base_cond, block_residuals=block_residuals, modulations=base_mod)  # (B, H, A)
-
-    def modulations(self, model, context, steps):
-        return Composition.modulations(self, model, context, steps)
 
 
 def make_composition(config) -> Composition:

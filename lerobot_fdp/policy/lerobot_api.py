@@ -96,28 +96,37 @@ def _true(value: str) -> bool:
     return value.strip().lower() in {"true", "1", "yes", "on", "t", "y"}
 
 
+# lerobot-train's options FDP refuses: (option, whether a value of it is refused, why and what to do instead).
+REFUSED_TRAIN_OPTIONS = (
+    (
+        "ema.enable",
+        _true,
+        "FDP keeps its own EMA of the weights (--policy.use_ema, on by default; --policy.ema_decay, "
+        "--policy.ema_power): each checkpoint's model.safetensors holds its EMA weights, its validation loss "
+        "scores them, and fdp_training_state.safetensors resumes it. LeRobot's EMA would average FDP's "
+        "trained weights a second time, into pretrained_model_ema/. Drop --ema.enable.",
+    ),
+    (
+        "parallelism.dp_shard",
+        lambda value: value.strip() != "1",
+        "FDP does not train sharded (FSDP2, HSDP): its EMA, its training state and its frozen base "
+        "hold every parameter whole on every process. Train with several processes under DDP: "
+        "torchrun --nproc_per_node=N lerobot-train ... without --parallelism.dp_shard (LeRobot's default).",
+    ),
+    (
+        "accelerator.gradient_accumulation.steps",
+        lambda value: value.strip() != "1",
+        "FDP counts a training step per forward pass (it keys the training draws, the steps of "
+        "validation.json and the resumed state), so gradient accumulation is not supported. Use a larger "
+        "--batch_size, or more processes (torchrun --nproc_per_node=N).",
+    ),
+)
+
+
 def check_train_flags() -> None:
-    """Raise ValueError naming the ``lerobot-train`` option FDP does not train under (see the module's
-    docstring); called by ``FDPPolicy.__init__`` in a training run, before the first step."""
-    value, given = _train_option("ema.enable")
-    if value is not None and _true(value):
-        raise ValueError(
-            f"{given}: FDP keeps its own EMA of the weights (--policy.use_ema, on by default; --policy.ema_decay, "
-            "--policy.ema_power): each checkpoint's model.safetensors holds its EMA weights, its validation loss "
-            "scores them, and fdp_training_state.safetensors resumes it. LeRobot's EMA would average FDP's "
-            "trained weights a second time, into pretrained_model_ema/. Drop --ema.enable."
-        )
-    value, given = _train_option("parallelism.dp_shard")
-    if value is not None and value.strip() != "1":
-        raise ValueError(
-            f"{given}: FDP does not train sharded (FSDP2, HSDP): its EMA, its training state and its frozen base "
-            "hold every parameter whole on every process. Train with several processes under DDP: "
-            "torchrun --nproc_per_node=N lerobot-train ... without --parallelism.dp_shard (LeRobot's default)."
-        )
-    value, given = _train_option("accelerator.gradient_accumulation.steps")
-    if value is not None and value.strip() != "1":
-        raise ValueError(
-            f"{given}: FDP counts a training step per forward pass (it keys the training draws, the steps of "
-            "validation.json and the resumed state), so gradient accumulation is not supported. Use a larger "
-            "--batch_size, or more processes (torchrun --nproc_per_node=N)."
-        )
+    """Raise ValueError naming the ``lerobot-train`` option FDP does not train under (``REFUSED_TRAIN_OPTIONS``,
+    the module's docstring); called by ``FDPPolicy.__init__`` in a training run, before the first step."""
+    for name, refused, why in REFUSED_TRAIN_OPTIONS:
+        value, given = _train_option(name)
+        if value is not None and refused(value):
+            raise ValueError(f"{given}: {why}")

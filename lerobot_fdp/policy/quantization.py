@@ -37,7 +37,6 @@ QUANTIZATIONS = ("none", "int8")
 # Which denoising networks int8 rounds (``--policy.int8_scope``): the base alone, the residuals kept
 # float32 [default], or every network the denoising loop runs.
 INT8_SCOPES = ("base", "all")
-RESIDUAL_MODULES = ("residual", "frozen_residuals")
 # Submodules whose Linears stay float32: those run once per chunk, not once per denoising step (the
 # observation encoders, the block-wise tokenizer, the conditioning embedding), and the timestep MLPs
 # (two D x D layers, which read their weight's dtype; the base's run once per chunk too).
@@ -94,17 +93,17 @@ def _int8_linear(linear: nn.Linear) -> nn.Module:
         return DynamicInt8Linear.from_float(float_linear)
 
 
-def denoising_linears(policy: nn.Module, scope: str = "all") -> dict[str, nn.Linear]:
+def denoising_linears(model: nn.Module, scope: str = "all") -> dict[str, nn.Linear]:
     """{qualified name: Linear} of every Linear the denoising loop runs (see the module docstring);
-    with ``scope="base"`` those of the base network only, not of the residuals."""
+    with ``scope="base"`` not those inside ``model.residual_levels`` (``FDPModel``'s residual networks)."""
     if scope not in INT8_SCOPES:
         raise ValueError(f"--policy.int8_scope={scope!r} must be one of {', '.join(INT8_SCOPES)}.")
+    levels = getattr(model, "residual_levels", []) if scope == "base" else []
+    residual = {id(module) for level in levels for module in level.modules()}
     return {
         name: module
-        for name, module in policy.named_modules()
-        if type(module) is nn.Linear
-        and not set(name.split(".")) & set(FLOAT32_MODULES)
-        and not (scope == "base" and name.split(".")[0] in RESIDUAL_MODULES)
+        for name, module in model.named_modules()
+        if type(module) is nn.Linear and not set(name.split(".")) & set(FLOAT32_MODULES) and id(module) not in residual
     }
 
 
