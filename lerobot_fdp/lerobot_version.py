@@ -27,6 +27,9 @@ CHECKED_SOURCES: dict[str, dict[str, frozenset[str]]] = {
         "lerobot.datasets.sampler.EpisodeAwareSampler": frozenset({"fbed86384e3b5348"}),
         "lerobot.datasets.sampler.compute_sampler_state": frozenset({"1b79af9fdd2f7b1d"}),
     },
+    "lerobot_fdp.policy.rollout_seeds": {
+        "lerobot.scripts.lerobot_eval.rollout": frozenset({"ed85d8da2c46d662"}),
+    },
 }
 """The same digest on 0.6.1 and on main at 7427f3180: neither fix is made upstream there (LeRobot's
 ``_query_hf_dataset`` and ``EpisodeAwareSampler`` are unchanged, huggingface/lerobot#4392 and #4692 open)."""

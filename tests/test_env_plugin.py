@@ -22,7 +22,8 @@ BIN = Path(sys.executable).parent
 PLUGIN = "lerobot_env_tinyreach"
 
 ENV_MODULE = '''
-"""A point reaching a goal in the unit square; a 16x16 camera shows both, the state is the point."""
+"""A point reaching a goal in the unit square; a 16x16 camera shows both, the state is the point. The
+reward is minus the distance to the goal (dense: any change of action changes an episode's sum)."""
 import gymnasium as gym
 import numpy as np
 
@@ -55,7 +56,7 @@ class ReachEnv(gym.Env):
         self.agent = np.clip(self.agent + 0.1 * np.clip(action, -1, 1), 0, 1)
         reached = bool(np.linalg.norm(self.agent - self.goal) < 0.1)
         info = {"is_success": reached} if self.report_success else {"succeed": reached}
-        return self._obs(), float(reached), reached, False, info
+        return self._obs(), -float(np.linalg.norm(self.agent - self.goal)), reached, False, info
 
     def render(self):
         return self._obs()["pixels"]
@@ -221,10 +222,12 @@ def test_recording_only_successes_of_an_expert_that_never_succeeds_leaves_nothin
     assert not (tmp_path / "data").exists()
 
 
-@pytest.mark.slow  # lerobot-train and lerobot-eval as subprocesses
-def test_fdp_trains_on_a_plugin_env_and_evaluates_with_lerobot_eval(plugin, tmp_path):
+@pytest.fixture(scope="module")
+def reach_checkpoint(plugin, tmp_path_factory):
+    """FDP trained by lerobot-train on demos recorded on the plugin env: its checkpoint folder."""
     from lerobot_fdp.datasets.from_env import record_from_env
 
+    tmp_path = tmp_path_factory.mktemp("reach")
     data = tmp_path / "data"
     recorded = record_from_env(env_config(episode_length=20), data, episodes=4, repo_id="local/reach", act=reach)
     assert recorded["successes"] >= 3  # the scripted expert reaches the goal
@@ -238,12 +241,40 @@ def test_fdp_trains_on_a_plugin_env_and_evaluates_with_lerobot_eval(plugin, tmp_
         check=False, capture_output=True, text=True, env=env, timeout=300,
     )
     assert train.returncode == 0, train.stderr[-3000:]
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def evaluate_reach(plugin, checkpoint, out: Path, episodes: int, batch_size: int) -> dict:
+    """``lerobot-eval`` of ``checkpoint`` on the plugin env: its eval_info.json."""
     evaluation = subprocess.run(
-        [str(BIN / "lerobot-eval"), f"--policy.path={out / 'checkpoints' / 'last' / 'pretrained_model'}",
-         "--policy.device=cpu", "--env.type=tinyreach", "--env.episode_length=10", "--eval.n_episodes=2",
-         "--eval.batch_size=2", "--eval.use_async_envs=false", f"--output_dir={tmp_path / 'eval'}"],
-        check=False, capture_output=True, text=True, env=env, timeout=300,
+        [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=tinyreach",
+         "--env.episode_length=10", f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
+         "--eval.use_async_envs=false", f"--output_dir={out}"],
+        check=False, capture_output=True, text=True, env=subprocess_env(plugin), timeout=300,
     )
     assert evaluation.returncode == 0, evaluation.stderr[-3000:]
-    overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
+    return json.loads((out / "eval_info.json").read_text())
+
+
+@pytest.mark.slow  # lerobot-train and lerobot-eval as subprocesses
+def test_fdp_trains_on_a_plugin_env_and_evaluates_with_lerobot_eval(plugin, reach_checkpoint, tmp_path):
+    overall = evaluate_reach(plugin, reach_checkpoint, tmp_path / "eval", episodes=2, batch_size=2)["overall"]
     assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+
+
+@pytest.mark.slow  # lerobot-eval as subprocesses
+def test_an_episode_acts_the_same_at_any_eval_batch_size(plugin, reach_checkpoint, tmp_path):
+    """Each chunk's noise is keyed by the episode's env seed, which lerobot-eval hands to an FDP policy
+    (issue 62, item 1): 25 episodes at ``--eval.batch_size`` 1, 5 and 25 are the same episodes, seed for
+    seed, with the same dense rewards (to the float32 rounding of batched matmuls) and outcomes."""
+    runs = {size: evaluate_reach(plugin, reach_checkpoint, tmp_path / f"batch{size}", 25, size)["per_task"][0]["metrics"]
+            for size in (1, 5, 25)}  # per episode, in seed order (--seed + the episode's index)
+    rewards = {size: np.array(run["sum_rewards"]) for size, run in runs.items()}
+    assert rewards[25].shape == (25,) and np.ptp(rewards[25]) > 0.5  # the episodes differ: a real comparison
+    # LeRobot sums an episode's rewards up to the step after its end where the batch runs on, so only
+    # the episodes that ran their full length (the failures) are summed alike at every batch size.
+    full_length = ~np.array(runs[25]["successes"])
+    assert full_length.sum() >= 10
+    for size in (1, 5):
+        assert runs[size]["successes"] == runs[25]["successes"]
+        np.testing.assert_allclose(rewards[size][full_length], rewards[25][full_length], rtol=0, atol=1e-3)

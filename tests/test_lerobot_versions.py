@@ -1,4 +1,4 @@
-"""The LeRobot versions the version-specific parts admit: the data-path fixes apply where LeRobot's code they
+"""The LeRobot versions the version-specific parts admit: the data-path fixes and the eval seeds' wrapper apply where LeRobot's code they
 replace is the code they were checked on (0.6.1, and main at 0.6.2, where neither bug is fixed), and stay
 off where it changed; the async commands run on the versions they were checked on (``docs/lerobot-versions.md``)."""
 
@@ -15,6 +15,7 @@ from lerobot_fdp import lerobot_version
 from lerobot_fdp.datasets import delta_query, resume_epoch
 from lerobot_fdp.deploy import policy_server, robot_client
 from lerobot_fdp.deploy.checks import check_lerobot_version
+from lerobot_fdp.policy import rollout_seeds
 
 
 @pytest.mark.parametrize("program", [policy_server.PROGRAM, robot_client.PROGRAM])
@@ -31,6 +32,9 @@ def test_the_fixes_apply_on_both_checked_versions(version, monkeypatch):
     monkeypatch.setattr(lerobot, "__version__", version)
     assert delta_query.install() and DatasetReader._query_hf_dataset is delta_query.query_hf_dataset
     assert resume_epoch.install() and EpisodeAwareSampler.set_epoch is resume_epoch.set_epoch
+    from lerobot.scripts import lerobot_eval
+
+    assert rollout_seeds.install() and lerobot_eval.rollout._fdp_wraps is not None
 
 
 def test_the_checked_sources_are_the_installed_lerobots():
@@ -40,6 +44,10 @@ def test_the_checked_sources_are_the_installed_lerobots():
     assert lerobot_version.changed_sources(delta_query.__name__, [delta_query._lerobot_query_hf_dataset]) == []
     originals = [EpisodeAwareSampler, resume_epoch.compute_sampler_state]
     assert lerobot_version.changed_sources(resume_epoch.__name__, originals) == []
+    from lerobot.scripts import lerobot_eval
+
+    rollout = getattr(lerobot_eval.rollout, "_fdp_wraps", lerobot_eval.rollout)
+    assert lerobot_version.changed_sources(rollout_seeds.__name__, [rollout]) == []
 
 
 def test_a_fix_stays_off_where_lerobot_changed_the_code_it_replaces(monkeypatch, caplog):

@@ -147,3 +147,30 @@ def test_the_ema_is_diffusers_own():
     policy = FDPPolicy(tiny_config(priority="prop,env-state", dtype="bfloat16"))
     policy.update()
     assert isinstance(policy.lifecycle.ema, EMAModel)
+
+
+def test_a_setting_measured_slower_than_float32_on_this_cpu_is_warned_of_at_load(monkeypatch, caplog):
+    """bf16 on a CPU without native bf16 units, or int8 without fast kernels, is a slow path: the policy
+    says so at load, naming the flag and the measured ratio (issue 62's bad input)."""
+    import logging
+
+    from lerobot_fdp.policy import cpu_speed
+
+    monkeypatch.setattr(cpu_speed, "measured_slowdown", lambda setting: {"bfloat16": 3.25, "int8": 1.05}[setting])
+    with caplog.at_level(logging.WARNING, logger=cpu_speed.__name__):
+        FDPPolicy(tiny_config(priority="prop,env-state", dtype="bfloat16"))
+        cpu_speed.warn_of_slow_settings("cpu", "float32", "int8")  # int8 measured as fast: no warning
+        cpu_speed.warn_of_slow_settings("cuda", "bfloat16", "none")  # off the CPU: nothing measured
+    warnings = [record.getMessage() for record in caplog.records if record.name == cpu_speed.__name__]
+    assert len(warnings) == 1
+    assert warnings[0].startswith("--policy.dtype=bfloat16 measured 3.2x slower than float32 on this CPU")
+    assert "Use --policy.dtype=float32" in warnings[0]
+
+
+@pytest.mark.skipif(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+                    or torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"),
+                    reason="an x86 CPU without native bf16 units emulates bf16")
+def test_bf16_is_measured_slower_than_float32_on_an_x86_cpu_without_bf16_units():
+    from lerobot_fdp.policy import cpu_speed
+
+    assert cpu_speed.measured_slowdown("bfloat16") > 1.0

@@ -198,6 +198,6 @@ def test_a_cpu_without_int8_kernels_fails_at_load_naming_the_flag(checkpoints, m
     def no_kernel(linear):
         raise RuntimeError("Didn't find engine for operation quantized::linear_prepack NoQEngine")
 
-    monkeypatch.setattr(quantization, "_int8_linear", no_kernel)
+    monkeypatch.setattr(quantization, "int8_linear", no_kernel)
     with pytest.raises(ValueError, match=r"--policy.inference_quantization=int8: PyTorch's int8 Linear kernel"):
         FDPPolicy.from_pretrained(checkpoints["dp-dit"])

@@ -26,7 +26,10 @@ from torch import Tensor
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
 from lerobot_fdp.policy.chunk_inpainting import chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.cpu_speed import warn_of_slow_settings
+from lerobot_fdp.policy import rollout_seeds
 from lerobot_fdp.policy.draws import crop_generator, frame_keys, training_draws, validation_draws
+from lerobot_fdp.policy.episode_noise import EpisodeNoise
 from lerobot_fdp.policy.fdp_model import FDPModel
 from lerobot_fdp.policy.input_health import ConstantFrames, InputMonitor
 from lerobot_fdp.policy.lerobot_api import check_train_flags, save_lerobot_weights, whole_state, writes_files
@@ -60,6 +63,7 @@ class FDPPolicy(PreTrainedPolicy):
             check_train_flags()  # LeRobot's --ema.enable, sharding, gradient accumulation (after 0.6.1)
         super().__init__(config)
         config.validate_features()
+        warn_of_slow_settings(config.device, config.dtype, "none")  # bf16 emulated on this CPU
         self.config = config
         self.model = FDPModel(config)
         self.register_state_dict_post_hook(_checkpoint_keys)  # the checkpoint's keys (see NETWORKS)
@@ -89,6 +93,9 @@ class FDPPolicy(PreTrainedPolicy):
         if config.crop_shape is not None:
             self._train_crop = transforms.RandomCrop(config.crop_shape)
             self._eval_crop = transforms.CenterCrop(config.crop_shape)
+        # Each chunk's initial noise, keyed by its episode (lerobot-eval names the env seeds).
+        self.episode_noise = EpisodeNoise()
+        rollout_seeds.install()
         self.reset()
 
     # The checkpoint's top-level names, resolvable as attributes: every state-dict key is an attribute
@@ -105,8 +112,10 @@ class FDPPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         """Clear the observation and action queues; call on ``env.reset()``. Logs the finished
-        episode's fallbacks to the base, if any."""
+        episode's fallbacks to the base, if any. The next episodes' noise is keyed by the seeds given to
+        ``episode_noise.expect`` before this call, else by their first observations (``episode_noise``)."""
         self.monitor.reset()
+        self.episode_noise.reset()
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.input_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
@@ -159,7 +168,8 @@ class FDPPolicy(PreTrainedPolicy):
         stands for the whole observation window (what LeRobot's RTC and async paths pass).
         ``inference_delay`` and ``prev_chunk_left_over`` (L, A) or (B, L, A): real-time chunking
         (``lerobot-rollout --inference.type=rtc``); the chunk inpaints the left-over of the previous
-        one, its first ``inference_delay`` actions equal to it (``chunk_inpainting``).
+        one, its first ``inference_delay`` actions equal to it (``chunk_inpainting``). ``noise``
+        (B, H, A): the chunk's initial noise; by default the episode's next (``episode_noise``).
         """
         self._require_inputs(batch)
         self.monitor.observe(_latest_frame(batch, self.config.input_features))
@@ -174,7 +184,7 @@ class FDPPolicy(PreTrainedPolicy):
             start=self.config.n_obs_steps - 1,
             chunk_length=self.config.n_action_steps,
         )
-        return self._chunk(observations, noise, prefix)
+        return self._chunk(observations, self._noise(batch, observations, noise), prefix)
 
     def supports_rtc(self) -> bool:
         """``lerobot-rollout --inference.type=rtc`` is supported (``predict_action_chunk``)."""
@@ -185,7 +195,9 @@ class FDPPolicy(PreTrainedPolicy):
         """One action (B, A) per call; a new chunk is sampled every ``n_action_steps`` calls from the
         last ``n_obs_steps`` observations. Every call must hold every input but a de-prioritised one
         under ``on_deprioritized_failure=base`` (its history is then dropped, not reused): a missing
-        input raises naming it, even between chunks, rather than acting on its stale history."""
+        input raises naming it, even between chunks, rather than acting on its stale history. ``noise``
+        (B, H, A): the next chunk's initial noise; by default the episode's next (``episode_noise``):
+        never the global RNG."""
         batch = {key: value for key, value in batch.items() if key != ACTION}
         self._require_inputs(batch)
         self.monitor.observe(batch)
@@ -195,7 +207,8 @@ class FDPPolicy(PreTrainedPolicy):
         self._queues = populate_queues(self._queues, batch)
         if self.chunk_due:
             window = self.observation_window()
-            chunk = self._chunk(self.prepare_observations(window, inference=True), noise)  # (B, n_action_steps, A)
+            observations = self.prepare_observations(window, inference=True)
+            chunk = self._chunk(observations, self._noise(window, observations, noise))  # (B, n_action_steps, A)
             self._queues[ACTION].extend(chunk.transpose(0, 1))
         return self._queues[ACTION].popleft()
 
@@ -257,6 +270,15 @@ class FDPPolicy(PreTrainedPolicy):
                 mask = failed.view(-1, *[1] * (x.ndim - 1))
                 observations[key] = torch.where(mask, torch.zeros_like(x), x)
         return weight, observations
+
+    def _noise(self, inputs: dict[str, Tensor], observations: dict[str, Tensor], noise: Tensor | None) -> Tensor:
+        """``noise``, else the episodes' next initial noise (B, H, A), keyed as ``episode_noise`` says
+        (``inputs``: the chunk's inputs as given, which key episodes without a seed)."""
+        if noise is not None:
+            return noise
+        device = next(x for x in observations.values() if x is not None).device
+        shape = (_batch_size(observations), self.config.horizon, self.config.action_feature.shape[0])
+        return self.episode_noise.draw(inputs, shape, device)
 
     def _chunk(self, observations: dict[str, Tensor], noise: Tensor | None, prefix=None) -> Tensor:
         """The executed slice of a sampled chunk: (B, n_action_steps, A). Counts the chunk and logs its
@@ -440,6 +462,7 @@ class FDPPolicy(PreTrainedPolicy):
         inference = not training_state and kwargs.get("dataset_stats") is None
         if policy.config.inference_quantization == "int8" and inference:
             policy.model.int8 = Int8Inference(policy.model, swaps=policy.lifecycle)
+            warn_of_slow_settings(policy.config.device, "float32", "int8")
         return policy
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):

@@ -73,7 +73,7 @@ def check_int8_kernels() -> None:
             "use --policy.inference_quantization=none."
         )
     try:
-        _int8_linear(nn.Linear(8, 8))(torch.zeros(1, 8))
+        int8_linear(nn.Linear(8, 8))(torch.zeros(1, 8))
     except (RuntimeError, NotImplementedError) as error:
         raise ValueError(
             f"--policy.inference_quantization=int8: PyTorch's int8 Linear kernel does not run here ({error}); "
@@ -81,7 +81,7 @@ def check_int8_kernels() -> None:
         ) from error
 
 
-def _int8_linear(linear: nn.Linear) -> nn.Module:
+def int8_linear(linear: nn.Linear) -> nn.Module:
     """A dynamically quantised copy of ``linear`` (int8 weights, per-output-channel scales)."""
     from torch.ao.nn.quantized.dynamic import Linear as DynamicInt8Linear
     from torch.ao.quantization import per_channel_dynamic_qconfig
@@ -166,7 +166,7 @@ class Int8Inference:
         state = self._state(linears)
         if state != self._fingerprint:
             with torch.no_grad():
-                self._int8 = {name: _int8_linear(linear) for name, linear in linears.items()}
+                self._int8 = {name: int8_linear(linear) for name, linear in linears.items()}
             self._fingerprint = state
 
     @property
