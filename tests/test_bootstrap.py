@@ -2,6 +2,7 @@
 
 import doctest
 
+import numpy as np
 import pytest
 
 import benchmarks.harness.bootstrap
@@ -108,3 +109,25 @@ def test_the_per_episode_bootstrap_pairs_the_episodes():
     assert one_more["mean"] == 2.0 and one_more["discordant"] == 1 and one_more["ci"][0] == 0.0
     with pytest.raises(ValueError, match="one value per episode"):
         paired_episodes([1.0, 0.0], [1.0])
+
+
+def test_the_seed_and_episode_bootstrap_pairs_episodes_within_seeds():
+    """Identical outcomes on every seed give a zero-width interval at 0; one discordant episode in 100 per
+    seed gives a narrow one; an extra seed that moves the other way widens it; seeds are resampled."""
+    from benchmarks.harness.bootstrap import paired_seeds_and_episodes
+
+    rng = np.random.default_rng(0)
+    reference = {seed: list(rng.integers(0, 2, 100).astype(float)) for seed in range(3)}
+    same = paired_seeds_and_episodes(reference, reference)
+    assert same["mean"] == 0.0 and same["ci"] == (0.0, 0.0) and same["discordant"] == [0, 0, 0]
+    shifted = {seed: list(outcomes) for seed, outcomes in reference.items()}
+    for seed in shifted:  # one more success per seed: +1 point each
+        shifted[seed][shifted[seed].index(0.0)] = 1.0
+    one = paired_seeds_and_episodes(shifted, reference)
+    assert one["per_seed"] == [1.0, 1.0, 1.0] and one["mean"] == 1.0 and one["discordant"] == [1, 1, 1]
+    assert 0.0 <= one["ci"][0] < 1.0 < one["ci"][1] <= 3.0
+    shifted[3], reference[3] = [0.0] * 100, [1.0] * 30 + [0.0] * 70  # a seed 30 points worse
+    mixed = paired_seeds_and_episodes(shifted, reference)
+    assert mixed["mean"] == -6.75 and mixed["ci"][0] < -20 and mixed["ci"][1] > 0
+    with pytest.raises(ValueError, match="seed 0: expected one value per episode"):
+        paired_seeds_and_episodes({0: [1.0, 0.0]}, {0: [1.0]})

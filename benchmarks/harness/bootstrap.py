@@ -81,6 +81,52 @@ def paired_episodes(
             "discordant": int(np.count_nonzero(difference))}
 
 
+def paired_seeds_and_episodes(
+    method: dict[int, list[float]], baseline: dict[int, list[float]], resamples: int = RESAMPLES, rng_seed: int = 0
+) -> dict:
+    """The paired bootstrap over training seeds and episodes: ``method`` and ``baseline`` map a training seed
+    to one value per test episode (1.0 or 0.0 for success), the same episodes (env seeds) in the same order
+    for both. Resamples the shared seeds with replacement, then each drawn seed's episodes *jointly* (an
+    episode both solve or both fail adds no spread), and averages the per-seed mean differences. Returns
+    ``seeds``, ``per_seed`` (points), ``mean``, ``ci`` (the 2.5 and 97.5 percentiles, points) and
+    ``discordant`` (per seed, the episodes whose values differ). Episodes resampled within a seed, not the
+    seed's rate: the pairing on the same noise is what the episodes share (``episode_noise``).
+
+    >>> result = paired_seeds_and_episodes({0: [1, 1, 0, 1], 1: [0, 0]}, {0: [1, 0, 0, 1], 1: [0, 1]})
+    >>> result["per_seed"], result["mean"], result["discordant"]
+    ([25.0, -50.0], -12.5, [1, 1])
+    """
+    seeds = sorted(set(method) & set(baseline))
+    if not seeds:
+        raise ValueError("no training seed is shared by the method and the baseline")
+    differences = []
+    for seed in seeds:
+        a, b = np.asarray(method[seed], dtype=float), np.asarray(baseline[seed], dtype=float)
+        if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+            raise ValueError(f"seed {seed}: expected one value per episode for both, in the same order; "
+                             f"got {a.shape} and {b.shape}")
+        differences.append(a - b)
+    rng = np.random.default_rng(rng_seed)
+    drawn = rng.integers(len(seeds), size=(resamples, len(seeds)))  # seeds with replacement
+    boot = np.zeros(resamples)
+    for index, difference in enumerate(differences):  # every draw of seed ``index``: its episodes again
+        hits = drawn == index  # (resamples, draws)
+        count = int(hits.sum())
+        if count:
+            means = difference[rng.integers(difference.size, size=(count, difference.size))].mean(axis=1)
+            boot += np.bincount(np.nonzero(hits)[0], weights=means, minlength=resamples)
+    boot = 100 * boot / len(seeds)
+    per_seed = np.round([100 * d.mean() for d in differences], 9)
+    low, high = np.round(np.percentile(boot, [2.5, 97.5]), 9)  # back onto the lattice, as paired_difference does
+    return {
+        "seeds": seeds,
+        "per_seed": [float(d) for d in per_seed],
+        "mean": float(np.round(per_seed.mean(), 9)),
+        "ci": (float(low), float(high)),
+        "discordant": [int(np.count_nonzero(d)) for d in differences],
+    }
+
+
 def format_points(value: float) -> str:
     """Success points as the tables print them: signed, one decimal. A value that one decimal would
     round to 0 keeps its side of 0 (two significant digits), so an interval end reads as its verdict
