@@ -278,7 +278,8 @@ class FDPPolicy(PreTrainedPolicy):
             return noise
         device = next(x for x in observations.values() if x is not None).device
         shape = (_batch_size(observations), self.config.horizon, self.config.action_feature.shape[0])
-        return self.episode_noise.draw(inputs, shape, device)
+        read = {key: inputs[key] for key in self.input_keys if key in inputs}  # not a batch's bookkeeping keys
+        return self.episode_noise.draw(read, shape, device)
 
     def _chunk(self, observations: dict[str, Tensor], noise: Tensor | None, prefix=None) -> Tensor:
         """The executed slice of a sampled chunk: (B, n_action_steps, A). Counts the chunk and logs its
