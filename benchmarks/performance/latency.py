@@ -2,7 +2,7 @@
 
 For DP-DiT (FDP's base on every modality), FDP block-wise (conv zero layers) and LeRobot's own
 ``diffusion`` policy (UNet), at each sampler setting (``--samplers``, default DDIM 8, DPM-Solver++ 4,
-DPM-Solver++ 2, UniPC 4) and precision (float32; int8: ``--policy.inference_quantization=int8``'s
+DPM-Solver++ 2, UniPC 4; ``dpm3``: DPM-Solver++ 3) and precision (float32; ``bf16``: bfloat16 autocast; int8: ``--policy.inference_quantization=int8``'s
 ``Int8Inference`` for FDP, its default ``--policy.int8_scope=base`` keeping the residual float32, and
 ``int8-all`` with the residual in int8 too (FDP only); torch.ao's dynamic int8 of the UNet's Linear
 layers for LeRobot's policy),
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+from contextlib import nullcontext
 import statistics
 import tempfile
 import time
@@ -47,11 +48,16 @@ from lerobot_fdp.policy.samplers import make_sampler
 
 MODELS = ("DP-DiT", "FDP blockwise (conv)", "LeRobot diffusion (UNet)")
 REFERENCE = "DP-DiT"
-SAMPLER_SETTINGS = {"ddim8": ("ddim", 8), "dpm4": ("dpm_solver", 4), "dpm2": ("dpm_solver", 2), "unipc4": ("unipc", 4)}
-LABELS = {"ddim8": "DDIM 8", "dpm4": "DPM-Solver++ 4", "dpm2": "DPM-Solver++ 2", "unipc4": "UniPC 4"}
+SAMPLER_SETTINGS = {"ddim8": ("ddim", 8), "dpm4": ("dpm_solver", 4), "dpm3": ("dpm_solver", 3), "dpm2": ("dpm_solver", 2),
+                    "unipc4": ("unipc", 4)}
+LABELS = {"ddim8": "DDIM 8", "dpm4": "DPM-Solver++ 4", "dpm3": "DPM-Solver++ 3", "dpm2": "DPM-Solver++ 2",
+          "unipc4": "UniPC 4"}
 # int8: --policy.inference_quantization=int8 as loaded (its default --policy.int8_scope=base: the residual
-# float32); int8-all: every denoising network in int8 (FDP only; for the others it is int8).
-PRECISIONS = ("fp32", "int8", "int8-all")
+# float32); int8-all: every denoising network in int8 (FDP only; for the others it is int8); bf16: the
+# networks under bfloat16 autocast (--policy.dtype=bfloat16; native only on AVX-512-BF16 or AMX CPUs).
+PRECISIONS = ("fp32", "int8", "int8-all", "bf16")
+DEFAULT_SAMPLERS = ("ddim8", "dpm4", "dpm2", "unipc4")
+DEFAULT_PRECISIONS = ("fp32", "int8", "int8-all")
 
 
 def placeholder_stats(setting: str) -> dict[str, dict[str, torch.Tensor]]:
@@ -88,14 +94,16 @@ class Cell:
 
     def select(self, sampler: str, precision: str) -> None:
         steps = SAMPLER_SETTINGS[sampler][1]
+        self.bf16 = precision == "bf16"
         if self.is_fdp:
             self.model.model.sampler = self.samplers[sampler]
             self.model.config.num_inference_steps = steps
             self.model.model.int8 = self.int8.get(precision)
+            self.model.config.dtype = "bfloat16" if self.bf16 else "float32"  # FDPModel.autocast reads it
         else:
             self.model.diffusion.noise_scheduler = self.samplers[sampler]
             self.model.diffusion.num_inference_steps = steps
-            self.model.diffusion.unet = self.float_unet if precision == "fp32" else self.int8_unet
+            self.model.diffusion.unet = self.int8_unet if precision.startswith("int8") else self.float_unet
 
     def runs(self, precision: str) -> bool:
         """int8-all differs from int8 only where there is a residual (FDP's composition)."""
@@ -106,8 +114,10 @@ class Cell:
         """(wall seconds, this process's CPU seconds, the chunk)."""
         self.model.eval()
         self.model.reset()
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 and not self.is_fdp else nullcontext()
         start, start_cpu = time.perf_counter(), time.process_time()
-        actions = self.model.predict_action_chunk(observation, noise=noise)
+        with autocast:
+            actions = self.model.predict_action_chunk(observation, noise=noise)
         return time.perf_counter() - start, time.process_time() - start_cpu, actions
 
 
@@ -157,7 +167,7 @@ def measure(setting: str, args, workdir: Path) -> str:
                 cell.select(sampler, precision)
                 *_, chunks[precision] = cell.chunk(observation, noise.clone())
                 deviation[cell.name, sampler, precision] = float((chunks[precision] - reference).abs().max())
-            for precision in chunks.keys() - {"fp32"}:
+            for precision in chunks.keys() - {"fp32"}:  # int8's or bf16's numerical effect
                 if "fp32" in chunks:
                     int8_deviation[cell.name, sampler, precision] = float((chunks[precision] - chunks["fp32"]).abs().max())
     times = {(cell.name, sampler, precision): [] for cell, sampler, precision in keys}
@@ -175,7 +185,7 @@ def measure(setting: str, args, workdir: Path) -> str:
         f"### {setting}: {', '.join(SETTINGS[setting][0])}",
         "",
         "| model | sampler | precision | p50 ms | p90 ms | CPU ms (p50) | p50 / DP-DiT (same setting) "
-        "| p50 / own fp32 DDIM 8 | max abs d to fp32 DDIM 8 | max abs d int8 to fp32 (same sampler) |",
+        "| p50 / own fp32 DDIM 8 | max abs d to fp32 DDIM 8 | max abs d int8 or bf16 to fp32 (same sampler) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for cell in cells:
@@ -197,8 +207,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
-    parser.add_argument("--samplers", nargs="+", default=list(SAMPLER_SETTINGS), choices=list(SAMPLER_SETTINGS))
-    parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=list(PRECISIONS))
+    parser.add_argument("--samplers", nargs="+", default=list(DEFAULT_SAMPLERS), choices=list(SAMPLER_SETTINGS))
+    parser.add_argument("--precisions", nargs="+", default=list(DEFAULT_PRECISIONS), choices=list(PRECISIONS))
     parser.add_argument("--dim", type=int, default=384)
     parser.add_argument("--layers", type=int, default=12)
     parser.add_argument("--heads", type=int, default=6)
