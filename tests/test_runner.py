@@ -502,3 +502,47 @@ def test_lerobots_pusht_is_evaluated_at_its_defaults_and_the_project_envs_keep_t
     assert push.env_flags("color") == [
         "--env.type=fdp_metaworld", "--env.task=push-v3", "--env.image_size=64", "--env.shift=color",
         "--env.placement=narrow", "--env.cameras=corner2", "--env.episode_length=200"]
+
+
+def test_a_cue_is_recorded_into_its_own_data_folder_and_each_condition_reaches_lerobot_eval(tmp_path, monkeypatch):
+    """E5: ``--cue`` goes to the recorder and names the data folder (cue and no-cue demos never mix);
+    an evaluation shows the training cue unless it asks for another condition."""
+    commands = []
+
+    def run(self, command, log, output):
+        commands.append(command)
+        (output / "meta").mkdir(parents=True, exist_ok=True)
+        (output / "meta" / "info.json").write_text(json.dumps({"total_episodes": 3}))
+        (output / "eval_info.json").write_text('{"overall": {"pc_success": 0.0}}')
+
+    monkeypatch.setattr(Runner, "_run", run)
+    runner = Runner(tmp_path, verbose=False)
+    task = Task("metaworld", "push-v3", cameras="corner2", placement="narrow", cue="as_trained", cue_size=0.4)
+    data = runner.record(task, 3, seed=0)
+    assert task.folder == "push-v3-corner264-narrow-cue_as_trained0.4" and task.folder in str(data)
+    assert Task("metaworld", "push-v3", cameras="corner2", placement="narrow").folder == "push-v3-corner264-narrow"
+    runner.evaluate(task, tmp_path / "ckpt", tmp_path / "e1")
+    runner.evaluate(task, tmp_path / "ckpt", tmp_path / "e2", cue="flipped")
+    runner.evaluate(task, tmp_path / "ckpt", tmp_path / "e3", cue="none")
+    record_cmd, trained, flipped, without = commands
+    assert record_cmd[record_cmd.index("--cue") + 1] == "as_trained" and "--cue-size" in record_cmd
+    assert {"--env.cue=as_trained", "--env.cue_size=0.4"} <= set(trained)
+    assert {"--env.cue=flipped", "--env.cue_size=0.4"} <= set(flipped)
+    assert not any(flag.startswith("--env.cue") for flag in without)
+    with pytest.raises(ValueError, match="as_trained"):
+        task.env_flags("none", cue="inverted")
+    with pytest.raises(ValueError, match="needs one of the project's env types with a camera"):
+        Task("metaworld", "push-v3", cue="as_trained")
+
+
+def test_evidence_rows_are_keyed_by_training_cue_and_cue_condition_and_unknown_cues_fail_at_parse(monkeypatch, capsys):
+    old = dict(task="push-v3", demos=25, seed=0, method="dp_dit", priority="", shift="none")
+    assert evidence.row_key(old) == evidence.row_key({**old, "cue": "none", "cue_condition": "none"})
+    trained = {**old, "cue": "as_trained", "cue_condition": "as_trained"}
+    assert evidence.row_key(trained) != evidence.row_key({**trained, "cue_condition": "flipped"})
+    for flags in (["--cue", "inverted"], ["--cue", "as_trained", "--cue-conditions", "as_trained", "upside"]):
+        argv = ["evidence", "--env", "metaworld", "--task", "push-v3", "--cameras", "corner2", *flags]
+        monkeypatch.setattr(sys, "argv", argv)
+        with pytest.raises(SystemExit) as exit_:
+            evidence.main()
+        assert exit_.value.code == 2 and "'none', 'as_trained', 'neutral', 'flipped', 'random'" in capsys.readouterr().err

@@ -33,13 +33,15 @@ from pathlib import Path
 
 from benchmarks.harness.report import markdown_table, summarise, write_report
 from benchmarks.harness.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, root_lock
+from lerobot_fdp.envs.cues import CUES
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",
                  "validation_episodes")
 BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None}  # rows published before the fields existed
-KEY_FIELDS = ("task", "placement", "demos", "seed", "method", "priority", "shift")
-KEY_DEFAULTS = {"placement": "default"}  # rows published before the field existed
+# ``cue``: the cue recorded into the training demos; ``cue_condition``: the cue lerobot-eval showed (E5).
+KEY_FIELDS = ("task", "placement", "cue", "demos", "seed", "method", "priority", "shift", "cue_condition")
+KEY_DEFAULTS = {"placement": "default", "cue": "none", "cue_condition": "none"}  # rows published before the fields existed
 
 
 def row_key(row: dict) -> tuple:
@@ -73,6 +75,14 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--priorities", nargs="+", default=["prop>env-state", "env-state>prop"])
     parser.add_argument("--shifts", nargs="+", default=["none"])
+    parser.add_argument("--cue", default="none", choices=CUES,
+                        help="cue recorded into the demos (E5; lerobot_fdp.envs.cues); its own data folder")
+    parser.add_argument("--cue-size", type=float, default=0.25, help="the cue's side, a fraction of the frame's")
+    parser.add_argument("--cue-conditions", nargs="+", default=None, choices=CUES,
+                        help="cue conditions each trained policy is evaluated under (--env.cue), one row each "
+                             "(default: the training --cue)")
+    parser.add_argument("--test-seed", type=int, default=Budget.test_seed,
+                        help="first env seed of the test episodes (lerobot-eval --seed)")
     parser.add_argument("--adapt", type=int, default=0, help="shifted demos for few-shot adaptation (0: none)")
     parser.add_argument("--steps", type=int, default=Budget.steps)
     parser.add_argument("--batch-size", type=int, default=Budget.batch_size)
@@ -96,6 +106,7 @@ def main() -> None:
                         help="episodes per checkpoint on the validation seeds (from env seed 5000)")
     parser.add_argument("--jobs", type=int, default=1, help="trainings/evaluations run at once (one core each)")
     args = parser.parse_args()
+    cue_conditions = args.cue_conditions or [args.cue]
 
     num_workers = args.num_workers
     if num_workers is None:  # two-core default: loader workers for one run, in-process loading for several
@@ -113,10 +124,14 @@ def main() -> None:
         device=args.device,
         checkpoints=args.checkpoints,
         validation_episodes=args.validation_episodes,
+        test_seed=args.test_seed,
     )
     runner = Runner(args.root, budget)
-    task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length,
-                args.placement)
+    try:
+        task = Task(args.env, args.task, args.cameras, args.image_size, tuple(args.priorities), args.episode_length,
+                    args.placement, args.cue, args.cue_size)
+    except ValueError as error:
+        parser.error(str(error))
     results_file = args.root / "results.json"
     results = json.loads(results_file.read_text()) if results_file.exists() else []
     done = {row_key(r) for r in results}
@@ -131,17 +146,20 @@ def main() -> None:
 
     lock = threading.Lock()
 
-    def record_result(demos, seed, method, priority, shift, checkpoint, run_dir):
-        key = (task.name, task.placement, demos, seed, method, priority, shift)
+    def record_result(demos, seed, method, priority, shift, checkpoint, run_dir, cue="none"):
+        key = (task.name, task.placement, task.cue, demos, seed, method, priority, shift, cue)
         if key in done:
             return
         out = run_dir / "eval" / f"{method}-{priority.replace('>', '_gt_') or 'joint'}-{shift}"
-        overall = runner.evaluate(task, checkpoint, out, shift)
+        if cue != "none":
+            out = out.with_name(f"{out.name}-cue_{cue}")
+        overall = runner.evaluate(task, checkpoint, out, shift, cue=cue)
         train_s = json.loads((checkpoint.parent.parent.parent / "wall_time.json").read_text())["train_s"]
         eval_s = json.loads((out / "wall_time.json").read_text())["eval_s"]
         row = dict(zip(KEY_FIELDS, key, strict=True))
         row |= {"success": overall["pc_success"], "episodes": overall["n_episodes"], "train_s": train_s, "eval_s": eval_s}
         row["successes"] = [int(s) for s in overall["successes"]]  # per episode, env seeds from --test seed
+        row |= {"test_seed": budget.test_seed, "cue_size": task.cue_size}
         selection = checkpoint.parent.parent.parent / "selection.json"
         if selection.exists():
             chosen = json.loads(selection.read_text())
@@ -156,21 +174,23 @@ def main() -> None:
     def run_unit(demos: int, seed: int, method: str, priority: str) -> None:
         """Train one method (and its adaptations), evaluate it on every shift."""
         adapted = args.adapt and method in ("dp_dit", "fdp_blockwise")
-        wanted = [(method, shift) for shift in args.shifts]
-        wanted += [(f"{method}_adapted", shift) for shift in args.shifts if adapted and shift != "none"]
-        if all((task.name, task.placement, demos, seed, name, priority, shift) in done for name, shift in wanted):
+        wanted = [(method, shift, cue) for shift in args.shifts for cue in cue_conditions]
+        wanted += [(f"{method}_adapted", shift, task.cue) for shift in args.shifts if adapted and shift != "none"]
+        if all((task.name, task.placement, task.cue, demos, seed, name, priority, shift, cue) in done
+               for name, shift, cue in wanted):
             return  # published already (results.json is kept in git; runs/ need not be)
         data = runner.record(task, demos, seed)
         run_dir = args.root / task.folder / f"{demos}demos" / f"seed{seed}"
         checkpoint = runner.train_method(task, data, run_dir, method, priority or args.priorities[0])
         for shift in args.shifts:
-            record_result(demos, seed, method, priority, shift, checkpoint, run_dir)
+            for cue in cue_conditions:
+                record_result(demos, seed, method, priority, shift, checkpoint, run_dir, cue)
         if adapted:
             for shift in (s for s in args.shifts if s != "none"):
                 shifted = runner.record(task, args.adapt, seed, shift=shift)
                 tag = f"{method}-{(priority or 'joint').replace('>', '_gt_')}-adapt-{shift}"
                 checkpoint_adapted = runner.adapt(task, checkpoint, shifted, run_dir / tag, method)
-                record_result(demos, seed, f"{method}_adapted", priority, shift, checkpoint_adapted, run_dir)
+                record_result(demos, seed, f"{method}_adapted", priority, shift, checkpoint_adapted, run_dir, task.cue)
 
     units = [
         (demos, seed, method, priority)

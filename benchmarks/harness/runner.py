@@ -28,6 +28,7 @@ from pathlib import Path
 
 from lerobot.envs.factory import make_env_config
 
+from lerobot_fdp.envs.cues import check_cue
 from lerobot_fdp.policy.priority import ALIASES
 from lerobot_fdp.search.runs import resume_command, stop_group
 from lerobot_fdp.search.success import check_reports_success
@@ -120,30 +121,49 @@ class Task:
     priorities: tuple[str, ...] = ("prop>env-state", "env-state>prop")
     episode_length: int = 0  # 0: the suite's default
     placement: str = "default"  # --env.placement of the recorder and of lerobot-eval alike
+    # The cue recorded into the demos (E5; lerobot_fdp.envs.cues): the training condition; lerobot-eval
+    # gets it as well unless an evaluation asks for another condition.
+    cue: str = "none"
+    cue_size: float = 0.25
+
+    def __post_init__(self) -> None:
+        check_cue(self.cue, self.cue_size)
+        if self.cue != "none" and (self.env == "pusht" or not self.cameras):
+            raise ValueError(f"--cue {self.cue} needs one of the project's env types with a camera "
+                             f"(adroit, metaworld with --cameras); got env={self.env!r}, cameras={self.cameras!r}")
 
     @property
     def folder(self) -> str:
-        """Run folder name: what the recorded data depends on (task, cameras, image size, length, placement)."""
+        """Run folder name: what the recorded data depends on (task, cameras, image size, length, placement,
+        cue), so data recorded with and without a cue never share a folder."""
         length = f"-len{self.episode_length}" if self.episode_length else ""
         if self.env == "pusht":  # LeRobot's env: its own camera and resolution
             return f"{self.name}{length}"
         cameras = f"-{self.cameras.replace(',', '+')}{self.image_size}" if self.cameras else "-lowdim"
         placement = f"-{self.placement}" if self.placement != "default" else ""
-        return f"{self.name}{cameras}{length}{placement}"
+        cue = f"-cue_{self.cue}{self.cue_size:g}" if self.cue != "none" else ""
+        return f"{self.name}{cameras}{length}{placement}{cue}"
 
     @property
     def env_type(self) -> str:
         return {"adroit": "adroit", "pusht": "pusht"}.get(self.env, "fdp_metaworld")
 
-    def env_flags(self, shift: str) -> list[str]:
-        """``lerobot-eval``'s ``--env.*`` flags for this task under ``shift``."""
+    def env_flags(self, shift: str, cue: str | None = None) -> list[str]:
+        """``lerobot-eval``'s ``--env.*`` flags for this task under ``shift`` and cue condition ``cue``
+        (None: the training cue)."""
+        cue = self.cue if cue is None else cue
+        check_cue(cue, self.cue_size)
         flags = [f"--env.type={self.env_type}", f"--env.task={self.name}"]
         if self.env != "pusht":  # the project's env types: cameras, resolution, scene shift, placement
             flags += [f"--env.image_size={self.image_size}", f"--env.shift={shift}", f"--env.placement={self.placement}"]
             if self.cameras:
                 flags.append(f"--env.cameras={self.cameras}")
+            if cue != "none":
+                flags += [f"--env.cue={cue}", f"--env.cue_size={self.cue_size}"]
         elif shift != "none":
             raise ValueError(f"--env.type=pusht has no scene shifts; got shift={shift!r}")
+        elif cue != "none":
+            raise ValueError(f"--env.type=pusht has no cue; got cue={cue!r}")
         if self.episode_length:
             flags.append(f"--env.episode_length={self.episode_length}")
         return flags
@@ -203,6 +223,8 @@ class Runner:
             command += ["--cameras", task.cameras]
         if task.episode_length:
             command += ["--max-steps", str(task.episode_length)]
+        if task.cue != "none":
+            command += ["--cue", task.cue, "--cue-size", str(task.cue_size)]
         self._run(command, out.parent / f"{out.name}.record.log", out)
         written = json.loads((out / "meta" / "info.json").read_text())["total_episodes"]
         if written < episodes:
@@ -281,21 +303,22 @@ class Runner:
 
     def evaluate(
         self, task: Task, checkpoint: Path, out: Path, shift: str = "none", episodes: int | None = None,
-        seed: int | None = None, policy_flags: tuple[str, ...] = (),
+        seed: int | None = None, policy_flags: tuple[str, ...] = (), cue: str | None = None,
     ) -> dict:
         """Evaluate ``checkpoint`` into ``out`` once (``episodes`` from env seed ``seed``; default: the
-        budget's test episodes and seeds; ``policy_flags`` added to lerobot-eval's) and return LeRobot's
-        overall metrics plus ``successes`` and ``max_rewards``, the per-episode outcomes in seed order."""
+        budget's test episodes and seeds; ``policy_flags`` added to lerobot-eval's; ``cue``: the cue
+        condition, None for the task's training cue) and return LeRobot's overall metrics plus
+        ``successes`` and ``max_rewards``, the per-episode outcomes in seed order."""
         with self._hold(out):
             return self._evaluate(task, checkpoint, out, shift, episodes or self.budget.eval_episodes,
-                                  self.budget.test_seed if seed is None else seed, policy_flags)
+                                  self.budget.test_seed if seed is None else seed, policy_flags, cue)
 
     def _evaluate(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int,
-                  policy_flags: tuple[str, ...] = ()) -> dict:
+                  policy_flags: tuple[str, ...] = (), cue: str | None = None) -> dict:
         info = out / "eval_info.json"
         if not info.exists():
             self._check_reports_success(task)
-            self._run_eval(task, checkpoint, out, shift, episodes, seed, policy_flags)
+            self._run_eval(task, checkpoint, out, shift, episodes, seed, policy_flags, cue)
         eval_info = json.loads(info.read_text())
         per_task = [t["metrics"] for t in eval_info.get("per_task", [])]
         return {**eval_info["overall"], "successes": [bool(s) for m in per_task for s in m["successes"]],
@@ -313,12 +336,12 @@ class Runner:
             self._reports_success.add(key)
 
     def _run_eval(self, task: Task, checkpoint: Path, out: Path, shift: str, episodes: int, seed: int,
-                  policy_flags: tuple[str, ...] = ()) -> None:
+                  policy_flags: tuple[str, ...] = (), cue: str | None = None) -> None:
         command = [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
             f"--policy.device={self.budget.device}",
-            *task.env_flags(shift),
+            *task.env_flags(shift, cue),
             *self._video_flags(task),
             f"--eval.n_episodes={episodes}",
             f"--eval.batch_size={min(self.budget.eval_batch, episodes)}",
