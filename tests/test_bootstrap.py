@@ -131,3 +131,20 @@ def test_the_seed_and_episode_bootstrap_pairs_episodes_within_seeds():
     assert mixed["mean"] == -6.75 and mixed["ci"][0] < -20 and mixed["ci"][1] > 0
     with pytest.raises(ValueError, match="seed 0: expected one value per episode"):
         paired_seeds_and_episodes({0: [1.0, 0.0]}, {0: [1.0]})
+
+
+def test_the_report_keeps_each_cue_condition_its_own_cell():
+    """E5's rows of one seed under several cue conditions are cells of their own, not seeds of one."""
+    from benchmarks.harness.report import summarise
+
+    row = dict(task="push-v3", placement="narrow", cue="as_trained", demos=25, seed=90, method="dp_dit", priority="",
+               shift="none", episodes=50, train_s=60.0, eval_s=60.0)
+    rows = [{**row, "cue_condition": cue, "success": success} for cue, success in (("as_trained", 66.0), ("flipped", 54.0))]
+    rows.append({**row, "cue": "none", "seed": 0, "success": 70.0})  # a row from before the cue fields
+    summary = summarise(rows)
+    assert sorted(summary) == [
+        ("push-v3 (narrow)", 25, "dp_dit", "", "none"),
+        ("push-v3 (narrow, cue as_trained)", 25, "dp_dit", "", "none, cue as_trained"),
+        ("push-v3 (narrow, cue as_trained)", 25, "dp_dit", "", "none, cue flipped"),
+    ]
+    assert [cell["seeds"] for cell in summary.values()] == [1, 1, 1]

@@ -23,15 +23,23 @@ from lerobot_fdp.envs.specs import SHIFTS
 
 
 def _task(row: dict) -> str:
-    placement = row.get("placement", "default")
-    return row["task"] if placement == "default" else f"{row['task']} ({placement})"
+    """The task as the tables name it: with its placement range and the cue of its demos (E5), if any."""
+    placement, cue = row.get("placement", "default"), row.get("cue", "none")
+    details = [placement] * (placement != "default") + [f"cue {cue}"] * (cue != "none")
+    return f"{row['task']} ({', '.join(details)})" if details else row["task"]
+
+
+def _condition(row: dict) -> str:
+    """The test condition: the scene shift and, where the cue differs from none, the cue shown (E5)."""
+    cue = row.get("cue_condition", "none")
+    return row["shift"] if cue == "none" else f"{row['shift']}, cue {cue}"
 
 
 def summarise(results: list[dict]) -> dict[tuple, dict]:
     """Mean and std of success (%) over seeds for each (task, demos, method, priority, shift)."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for row in results:
-        groups[(_task(row), row["demos"], row["method"], row["priority"], row["shift"])].append(row)
+        groups[(_task(row), row["demos"], row["method"], row["priority"], _condition(row))].append(row)
     summary = {}
     for key, rows in groups.items():
         rates = [row["success"] for row in sorted(rows, key=lambda row: row["seed"])]
@@ -71,7 +79,7 @@ def paired(results: list[dict]) -> dict[tuple, dict]:
     its baseline (``baseline_of``) on the same setting, with the bootstrap 95% interval."""
     cells: dict[tuple, dict[int, tuple[float, int]]] = defaultdict(dict)
     for row in results:
-        key = (_task(row), row["demos"], row["method"], row["priority"], row["shift"])
+        key = (_task(row), row["demos"], row["method"], row["priority"], _condition(row))
         cells[key][row["seed"]] = (row["success"], row["episodes"])
     comparisons = {}
     for (task, demos, method, priority, shift), by_seed in sorted(cells.items()):
