@@ -426,7 +426,9 @@ def test_without_checkpoint_selection_the_last_checkpoint_is_tested_and_saved_on
     assert checkpoint.parent.name == "last" and "--save_freq=1000" in commands[0] and len(commands) == 1
 
 
-def test_the_recorder_and_the_evaluation_get_the_same_placement(tmp_path, monkeypatch):
+def record_commands(monkeypatch) -> list[list[str]]:
+    """Replace the runner's subprocesses by a recorder of their commands that writes what each leaves (3
+    demos; an evaluation at 0%); returns the list the commands go to."""
     commands = []
 
     def run(self, command, log, output):
@@ -436,6 +438,11 @@ def test_the_recorder_and_the_evaluation_get_the_same_placement(tmp_path, monkey
         (output / "eval_info.json").write_text('{"overall": {"pc_success": 0.0}}')
 
     monkeypatch.setattr(Runner, "_run", run)
+    return commands
+
+
+def test_the_recorder_and_the_evaluation_get_the_same_placement(tmp_path, monkeypatch):
+    commands = record_commands(monkeypatch)
     runner = Runner(tmp_path, verbose=False)
     task = Task("metaworld", "push-v3", cameras="corner2", placement="wide")
     data = runner.record(task, 3, seed=0)
@@ -507,15 +514,7 @@ def test_lerobots_pusht_is_evaluated_at_its_defaults_and_the_project_envs_keep_t
 def test_a_cue_is_recorded_into_its_own_data_folder_and_each_condition_reaches_lerobot_eval(tmp_path, monkeypatch):
     """E5: ``--cue`` goes to the recorder and names the data folder (cue and no-cue demos never mix);
     an evaluation shows the training cue unless it asks for another condition."""
-    commands = []
-
-    def run(self, command, log, output):
-        commands.append(command)
-        (output / "meta").mkdir(parents=True, exist_ok=True)
-        (output / "meta" / "info.json").write_text(json.dumps({"total_episodes": 3}))
-        (output / "eval_info.json").write_text('{"overall": {"pc_success": 0.0}}')
-
-    monkeypatch.setattr(Runner, "_run", run)
+    commands = record_commands(monkeypatch)
     runner = Runner(tmp_path, verbose=False)
     task = Task("metaworld", "push-v3", cameras="corner2", placement="narrow", cue="as_trained", cue_size=0.4)
     data = runner.record(task, 3, seed=0)
