@@ -6,6 +6,8 @@ nothing else: it sets no environment variable of its own (the LeRobot modules it
 LeRobot CLI has set before it imports plugins: ``docs/lerobot-fixes.md``), no RNG state and none of
 LeRobot's code, so a user training another policy with the plugin installed sees LeRobot unchanged.
 The two data-path fixes (:mod:`lerobot_fdp.datasets`) are installed when an ``FDPConfig`` is constructed, i.e. for FDP runs;
+the wrapper that hands ``lerobot-eval``'s episode seeds to an FDP policy (:mod:`lerobot_fdp.policy.rollout_seeds`)
+when an ``FDPPolicy`` is built in a process running LeRobot's eval;
 the MuJoCo renderer is chosen where the project's env types build MuJoCo (``docs/lerobot-fixes.md``).
 """
 

@@ -23,11 +23,11 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
+from lerobot_fdp.policy import rollout_seeds
 from lerobot_fdp.policy.base_checkpoint import load_base, refuse_generic_fine_tuning
 from lerobot_fdp.policy.chunk_inpainting import chunk_prefix
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.cpu_speed import warn_of_slow_settings
-from lerobot_fdp.policy import rollout_seeds
 from lerobot_fdp.policy.draws import crop_generator, frame_keys, training_draws, validation_draws
 from lerobot_fdp.policy.episode_noise import EpisodeNoise
 from lerobot_fdp.policy.fdp_model import FDPModel
