@@ -39,7 +39,8 @@ from pathlib import Path
 # is ~1.5x the throughput of one run at a time with two threads and loader workers.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from benchmarks.harness.runner import LABELS, Budget, Runner, Task  # noqa: E402
+from benchmarks.harness.methods import LABELS  # noqa: E402
+from benchmarks.harness.runner import Budget, Runner, Task  # noqa: E402
 
 PROGRESS_BAR = re.compile(r"(\d+)/(\d+) \[([\d:]+)<([\d:?]+)")  # tqdm: "n/total [elapsed<left"
 TRAIN_LOSS = re.compile(r"step:\S+ .*loss:([\d.]+)")  # lerobot-train's log line

@@ -140,8 +140,9 @@ def test_the_loss_of_a_level_is_the_chained_objective(tmp_path):
     assert torch.allclose(loss, ((noise - eps_theta - eps_1 - eps_2) ** 2).mean(), atol=1e-6)
 
 
-def test_a_saved_level_is_self_contained(tmp_path):
-    *_, level2 = chain(tmp_path)
+@pytest.mark.parametrize("composition", ["blockwise", "output"])
+def test_a_saved_level_is_self_contained(tmp_path, composition):
+    *_, level2 = chain(tmp_path, composition=composition)
     perturbed(level2.model.residual, seed=5)
     level2.save_pretrained(tmp_path / "top")
     loaded = FDPPolicy.from_pretrained(tmp_path / "top").eval()
@@ -244,7 +245,7 @@ def reach_demos(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reach_base(reach_demos, tmp_path_factory):
-    """A base on ``prop``, shared by both compositions' chains."""
+    """A base on ``prop``, level 0 of the chain."""
     return lerobot_train(reach_demos, tmp_path_factory.mktemp("chain") / "level0", "--policy.priority=prop>env-state>vision")
 
 
@@ -259,13 +260,13 @@ def lerobot_train(data, out, *flags):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("composition", ["blockwise", "output"])
-def test_each_level_is_one_lerobot_train_run_and_the_top_one_runs_in_lerobot_eval(
-    reach_demos, reach_base, tmp_path, composition
-):
+def test_each_level_is_one_lerobot_train_run_and_the_top_one_runs_in_lerobot_eval(reach_demos, reach_base, tmp_path):
     """base (prop) -> level 1 (prop>env-state) -> level 2 (prop>env-state>vision), each a lerobot-train
     run over the previous checkpoint; the frozen levels leave training bit-identical; lerobot-eval
-    rolls the top level out in MuJoCo; its hub card names every level."""
+    rolls the top level out in MuJoCo; its hub card names every level. Block-wise here; the output
+    composition's chain is the same code path through the CLIs, its levels checked in-process above
+    (bit-identical training, the saved level self-contained)."""
+    composition = "blockwise"
     levels = [reach_base]
     for priority in ("prop>env-state", "prop>env-state>vision"):
         levels.append(lerobot_train(reach_demos, tmp_path / f"level{len(levels)}", f"--policy.priority={priority}",

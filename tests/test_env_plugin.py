@@ -257,18 +257,14 @@ def evaluate_reach(plugin, checkpoint, out: Path, episodes: int, batch_size: int
 
 
 @pytest.mark.slow  # lerobot-train and lerobot-eval as subprocesses
-def test_fdp_trains_on_a_plugin_env_and_evaluates_with_lerobot_eval(plugin, reach_checkpoint, tmp_path):
-    overall = evaluate_reach(plugin, reach_checkpoint, tmp_path / "eval", episodes=2, batch_size=2)["overall"]
-    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
-
-
-@pytest.mark.slow  # lerobot-eval as subprocesses
 def test_an_episode_acts_the_same_at_any_eval_batch_size(plugin, reach_checkpoint, tmp_path):
-    """Each chunk's noise is keyed by the episode's env seed, which lerobot-eval hands to an FDP policy
-    (issue 62, item 1): 25 episodes at ``--eval.batch_size`` 1, 5 and 25 are the same episodes, seed for
-    seed, with the same dense rewards (to the float32 rounding of batched matmuls) and outcomes."""
-    runs = {size: evaluate_reach(plugin, reach_checkpoint, tmp_path / f"batch{size}", 25, size)["per_task"][0]["metrics"]
-            for size in (1, 5, 25)}  # per episode, in seed order (--seed + the episode's index)
+    """FDP trained by lerobot-train on a plugin env's demos, evaluated by lerobot-eval on it. Each chunk's
+    noise is keyed by the episode's env seed, which lerobot-eval hands to an FDP policy (issue 62, item 1):
+    25 episodes at ``--eval.batch_size`` 1, 5 and 25 are the same episodes, seed for seed, with the same
+    dense rewards (to the float32 rounding of batched matmuls) and outcomes."""
+    infos = {size: evaluate_reach(plugin, reach_checkpoint, tmp_path / f"batch{size}", 25, size) for size in (1, 5, 25)}
+    assert all(info["overall"]["n_episodes"] == 25 for info in infos.values())
+    runs = {size: info["per_task"][0]["metrics"] for size, info in infos.items()}  # per episode, in seed order
     rewards = {size: np.array(run["sum_rewards"]) for size, run in runs.items()}
     assert rewards[25].shape == (25,) and np.ptp(rewards[25]) > 0.5  # the episodes differ: a real comparison
     # LeRobot sums an episode's rewards up to the step after its end where the batch runs on, so only

@@ -16,7 +16,8 @@ from safetensors.torch import load_file
 
 from benchmarks.experiments import episode_stats, evidence
 from benchmarks.harness.report import markdown_table, panels, plot, summarise
-from benchmarks.harness.runner import Budget, Runner, Task, root_lock
+from benchmarks.harness.locks import root_lock
+from benchmarks.harness.runner import Budget, Runner, Task
 
 # The working folder of the runner processes a test starts: where ``benchmarks`` imports from.
 REPOSITORY = Path(__file__).parents[1]
@@ -70,6 +71,13 @@ def test_the_report_command_rewrites_tables_and_plot_from_the_rows_and_names_a_m
     other = subprocess.run(both, cwd=REPOSITORY, capture_output=True, text=True)
     assert other.returncode == 2 and "other/results.json is not a list of evidence rows" in other.stderr
     assert (tmp_path / "results.md").stat().st_mtime_ns == before  # nothing written
+
+
+def test_the_report_imports_nothing_of_lerobot():
+    """Tables and plots are rewritten from the rows alone: the report starts in a fraction of a second."""
+    script = "import sys, benchmarks.harness.report; print(sorted({m.split('.')[0] for m in sys.modules} & {'lerobot', 'lerobot_fdp', 'torch'}))"
+    result = subprocess.run([sys.executable, "-c", script], cwd=REPOSITORY, capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
 
 
 @pytest.mark.slow  # records, trains and evaluates through LeRobot's CLIs
@@ -183,6 +191,19 @@ def test_every_training_and_evaluation_runs_on_the_budget_device(tmp_path, monke
     runner.evaluate(task, checkpoint, tmp_path / "eval")
     assert [Path(c[0]).name for c in commands] == ["lerobot-train", "lerobot-train", "lerobot-eval"]
     assert all("--policy.device=cuda" in c and "--policy.device=cpu" not in c for c in commands)
+
+
+def test_the_budget_window_reaches_every_trained_network_and_the_residual_takes_its_bases(tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(Runner, "_run", recording_run(commands))
+    task = Task("metaworld", "push-v3", cameras="corner2")
+    for n_obs_steps, flags in ((None, set()), (1, {"--policy.n_obs_steps=1"})):
+        runner = Runner(tmp_path / str(n_obs_steps), Budget(n_obs_steps=n_obs_steps), verbose=False)
+        for method in ("dp_dit", "diffusion", "fdp_blockwise"):
+            runner.train_method(task, tmp_path / "data", tmp_path / str(n_obs_steps) / "seed0", method, "prop>vision")
+        windows = [{flag for flag in c if flag.startswith("--policy.n_obs_steps")} for c in commands]
+        assert windows == [flags, flags, flags, set()]  # dp_dit, diffusion, the base; the residual adopts the base's
+        commands.clear()
 
 
 def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):

@@ -142,6 +142,7 @@ BAD_FLAGS = [
     (["--policy.phase=residual"], "the search sets --policy.phase itself"),
     (["--policy.device=cuda"], "the search sets --policy.device itself (use --device)"),
     (["--policy.dim_model=30", "--policy.n_heads=4"], "--policy.dim_model=30 must be divisible by n_heads=4"),
+    (["--policy.n_obs_steps=0"], "--policy.n_obs_steps=0 must be >= 1"),
     (["--policy.n_layers=two"], "Couldn't parse 'two' into an int"),
     (["--env.type=nowhere", "--env.task=door"], "--env.type=nowhere is not one of"),
     (["--env.type=adroit"], "--env.type and --env.task go together"),
@@ -243,14 +244,21 @@ def test_a_finished_run_is_not_trained_again_and_its_curve_skips_last(tmp_path):
     assert search_runs.validation_curve(run) == [(4, 0.5), (8, 0.3), (12, 0.4)]
 
 
-def test_an_evaluation_is_reused_for_its_checkpoint_only(tmp_path):
+def test_an_evaluation_is_reused_for_its_checkpoint_only(tmp_path, monkeypatch):
+    # lerobot-eval stands in as a script that logs its arguments and fails (the real one: the end-to-end tests)
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "lerobot-eval").write_text('#!/bin/sh\necho "ran $*"\nexit 1\n')
+    (tmp_path / "bin" / "lerobot-eval").chmod(0o755)
+    monkeypatch.setattr(search_runs, "BIN", tmp_path / "bin")
     out, checkpoint = tmp_path / "evals" / "joint", tmp_path / "ckpt"
     out.mkdir(parents=True)
     (out / "eval_info.json").write_text(json.dumps({"overall": {"pc_success": 30.0, "avg_sum_reward": 1.0}}))
     (out / search_runs.EVALUATED).write_text(json.dumps({"checkpoint": str(checkpoint)}))
     assert search_runs.evaluate(checkpoint, out, ["--env.type=none"])["pc_success"] == 30.0
+    assert not out.with_name("joint.eval.log").exists()  # reused: nothing ran
     with pytest.raises(RuntimeError, match="lerobot-eval failed"):  # another checkpoint: evaluated anew
         search_runs.evaluate(tmp_path / "other", out, ["--env.type=none"])
+    assert f"ran --policy.path={tmp_path / 'other'} --env.type=none" in out.with_name("joint.eval.log").read_text()
     assert not (out / "eval_info.json").exists()  # the stale result is gone
 
 

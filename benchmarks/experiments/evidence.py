@@ -32,13 +32,15 @@ import threading
 from pathlib import Path
 
 from benchmarks.harness.report import markdown_table, summarise, write_report
-from benchmarks.harness.runner import METHODS, PRIORITY_FREE, Budget, Runner, Task, root_lock
+from benchmarks.harness.locks import root_lock
+from benchmarks.harness.methods import METHODS, PRIORITY_FREE
+from benchmarks.harness.runner import Budget, Runner, Task
 from lerobot_fdp.envs.cues import CUES
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",
-                 "validation_episodes")
-BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None}  # rows published before the fields existed
+                 "validation_episodes", "n_obs_steps")
+BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None, "n_obs_steps": None}  # rows published before the fields existed
 # ``cue``: the cue recorded into the training demos; ``cue_condition``: the cue lerobot-eval showed (E5).
 KEY_FIELDS = ("task", "placement", "cue", "demos", "seed", "method", "priority", "shift", "cue_condition")
 KEY_DEFAULTS = {"placement": "default", "cue": "none", "cue_condition": "none"}  # rows published before the fields existed
@@ -91,6 +93,8 @@ def main() -> None:
     parser.add_argument("--heads", type=int, default=Budget.n_heads)
     parser.add_argument("--episodes", type=int, default=Budget.eval_episodes)
     parser.add_argument("--episode-length", type=int, default=0)
+    parser.add_argument("--n-obs-steps", type=int, default=None,
+                        help="observation steps of every trained policy (default: each policy's own, 2)")
     parser.add_argument("--lr", type=float, default=Budget.lr)
     parser.add_argument("--warmup", type=int, default=Budget.warmup_steps)
     parser.add_argument("--device", default=Budget.device, help="torch device of every run: cpu, cuda, ...")
@@ -120,6 +124,7 @@ def main() -> None:
         eval_episodes=args.episodes,
         lr=args.lr,
         warmup_steps=args.warmup,
+        n_obs_steps=args.n_obs_steps,
         num_workers=num_workers,
         device=args.device,
         checkpoints=args.checkpoints,

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.harness.bootstrap import format_interval, paired_episodes
-from benchmarks.harness.runner import LABELS, Budget, Runner, Task
+from benchmarks.harness.methods import LABELS
+from benchmarks.harness.runner import Budget, Runner, Task
 
 TASK = Task("pusht", "PushT-v0", priorities=("prop>vision",))
 PRIORITY = "prop>vision"

@@ -18,8 +18,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from benchmarks.harness.bootstrap import format_interval, format_per_seed, format_points, paired_difference
-from benchmarks.harness.runner import LABELS, root_lock
-from lerobot_fdp.envs.specs import SHIFTS
+from benchmarks.harness.locks import root_lock
+from benchmarks.harness.methods import LABELS
 
 
 def _task(row: dict) -> str:
@@ -160,8 +160,7 @@ def plot(summary: dict[tuple, dict], path: Path, curves: dict[str, list[tuple[in
     for task, demos in sorted({key[:2] for key in summary}):
         cells = {key[2:]: value for key, value in summary.items() if key[:2] == (task, demos)}
         policies = sorted({(method, priority) for method, priority, _ in cells})
-        shifts = sorted({shift for *_, shift in cells},
-                        key=lambda s: (SHIFTS.index(s) if s in SHIFTS else len(SHIFTS), s))
+        shifts = sorted({shift for *_, shift in cells}, key=lambda s: (s != "none", s))  # the default scene first
         width = 0.8 / len(policies)
         ax = axes[f"{task}, {demos} demos"]
         for index, policy in enumerate(policies):

@@ -11,7 +11,6 @@ resumes where it stopped, and an interrupted training continues from its last ch
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import shutil
@@ -27,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot.envs.factory import make_env_config
+
+from benchmarks.harness.locks import file_lock
 
 from lerobot_fdp.envs.cues import check_cue
 from lerobot_fdp.policy.priority import ALIASES
@@ -44,19 +45,6 @@ ENV = {
     "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
 }
 
-# Methods: how each one is trained. FDP variants and PoCo share one base run per priority.
-METHODS = ("dp_dit", "diffusion", "poco", "cfg", "fdp_output", "fdp_blockwise")
-LABELS = {
-    "dp_dit": "DP-DiT",
-    "diffusion": "LeRobot diffusion (UNet)",
-    "poco": "PoCo (lambda=0.1)",
-    "cfg": "CFG (w=0.1)",
-    "fdp_output": "FDP output",
-    "fdp_blockwise": "FDP blockwise",
-    "fdp_blockwise_adapted": "FDP blockwise, residual adapted to the shift",
-    "dp_dit_adapted": "DP-DiT, fine-tuned to the shift",
-}
-PRIORITY_FREE = ("dp_dit", "diffusion")  # methods that condition jointly: no priority order
 
 
 def joint_order(priority: str) -> str:
@@ -81,6 +69,9 @@ class Budget:
     n_layers: int = 4
     n_heads: int = 4
     unet_down_dims: tuple[int, ...] = (64, 128, 256)  # LeRobot's UNet at a comparable size
+    # Observation steps every trained policy sees (None: each policy's default, 2 for FDP, DP-DiT and
+    # LeRobot's diffusion). FDP's residual takes its base's (``n_obs_steps`` is base-defined).
+    n_obs_steps: int | None = None
     eval_episodes: int = 50
     eval_batch: int = 25
     lr: float = 1e-4  # the paper's AdamW learning rate; the same for every method
@@ -105,8 +96,12 @@ class Budget:
             f"--policy.dim_model={self.dim_model}",
             f"--policy.n_layers={self.n_layers}",
             f"--policy.n_heads={self.n_heads}",
+            *self.window_flags(),
             *self.optimizer_flags(),
         ]
+
+    def window_flags(self) -> list[str]:
+        return [] if self.n_obs_steps is None else [f"--policy.n_obs_steps={self.n_obs_steps}"]
 
     def optimizer_flags(self) -> list[str]:
         return [f"--policy.optimizer_lr={self.lr}", f"--policy.scheduler_warmup_steps={self.warmup_steps}"]
@@ -169,19 +164,6 @@ class Task:
         return flags
 
 
-@contextmanager
-def file_lock(path: Path) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``path`` across processes (and threads, each opening it anew);
-    released when the file closes, or when the process dies."""
-    with open(path, "w") as guard:
-        fcntl.flock(guard, fcntl.LOCK_EX)
-        yield
-
-
-def root_lock(root: Path):
-    """Hold an exclusive lock on an evidence root's rows across processes: the runners that share a
-    root, and ``benchmarks.harness.report`` rewriting its tables, take turns."""
-    return file_lock(root / ".results.lock")
 
 
 @dataclass
@@ -458,6 +440,7 @@ class Runner:
             "--policy.noise_scheduler_type=DDIM",
             "--policy.num_inference_steps=8",
             f"--policy.down_dims=[{','.join(map(str, self.budget.unet_down_dims))}]",
+            *self.budget.window_flags(),
             *self.budget.optimizer_flags(),
         ]
 

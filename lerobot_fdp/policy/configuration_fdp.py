@@ -397,6 +397,8 @@ class FDPConfig(PreTrainedConfig):
 
     def check_architecture(self) -> None:
         check_num_inference_steps(self.num_inference_steps, self.num_train_timesteps)
+        if self.n_obs_steps < 1:
+            raise ValueError(f"--policy.n_obs_steps={self.n_obs_steps} must be >= 1 (the current observation).")
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 f"--policy.n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
