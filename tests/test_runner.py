@@ -206,6 +206,44 @@ def test_the_budget_window_reaches_every_trained_network_and_the_residual_takes_
         commands.clear()
 
 
+def test_e5s_methods_the_base_alone_dp_dit_at_fdps_total_updates_and_actions_per_chunk_at_evaluation(tmp_path, monkeypatch):
+    """``fdp_base`` tests the base checkpoint FDP's residual is trained over (the lowest validation loss) and
+    trains nothing more; ``dp_dit_equal`` trains DP-DiT for twice the steps; ``eval_n_action_steps`` reaches
+    every lerobot-eval, validation included, and no lerobot-train."""
+    commands = []
+
+    def run(self, command, log, output):
+        commands.append(command)
+        output.mkdir(parents=True, exist_ok=True)
+        if Path(command[0]).name == "lerobot-train":
+            for step, loss in (("000002", 0.5), ("000004", 0.3), ("000006", 0.4), ("000008", 0.6)):
+                (output / "checkpoints" / step / "pretrained_model").mkdir(parents=True, exist_ok=True)
+                (output / "checkpoints" / step / "pretrained_model" / "validation.json").write_text(
+                    json.dumps({"validation_loss": loss}))
+            return
+        (output / "eval_info.json").write_text(json.dumps({"overall": {"pc_success": 50.0}, "per_task": [
+            {"metrics": {"successes": [1, 0]}}]}))
+
+    monkeypatch.setattr(Runner, "_run", run)
+    runner = Runner(tmp_path, Budget(steps=8, checkpoints=2, eval_n_action_steps=2), verbose=False)
+    task = Task("metaworld", "push-v3", cameras="corner2")
+    seed_dir = tmp_path / "seed0"
+    base = runner.train_method(task, tmp_path / "data", seed_dir, "fdp_base", "prop>vision")
+    assert base == seed_dir / "base-prop_gt_vision" / "checkpoints" / "000004" / "pretrained_model"
+    runner.train_method(task, tmp_path / "data", seed_dir, "fdp_blockwise", "prop>vision")
+    equal = runner.train_method(task, tmp_path / "data", seed_dir, "dp_dit_equal", "prop>vision")
+    runner.evaluate(task, base, tmp_path / "eval")
+    trains = [c for c in commands if Path(c[0]).name == "lerobot-train"]
+    assert [Path(next(f for f in c if f.startswith("--output_dir=")).split("=", 1)[1]).name for c in trains] == [
+        "base-prop_gt_vision", "fdp_blockwise-prop_gt_vision", "dp_dit_equal"]  # the base once
+    assert "--steps=16" in trains[2] and "--policy.priority=prop,vision" in trains[2]
+    assert equal.parts[-4] == "dp_dit_equal"
+    evals = [c for c in commands if Path(c[0]).name == "lerobot-eval"]
+    assert {"--seed=5000", "--seed=1000"} <= {flag for c in evals for flag in c}  # validation and test evaluations
+    assert all("--policy.n_action_steps=2" in c for c in evals)
+    assert not any(flag.startswith("--policy.n_action_steps") for c in trains for flag in c)
+
+
 def test_parallel_methods_sharing_a_base_train_it_once(tmp_path, monkeypatch):
     calls = []
 

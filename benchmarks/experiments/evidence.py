@@ -33,14 +33,14 @@ from pathlib import Path
 
 from benchmarks.harness.report import markdown_table, summarise, write_report
 from benchmarks.harness.locks import root_lock
-from benchmarks.harness.methods import METHODS, PRIORITY_FREE
+from benchmarks.harness.methods import DEFAULT_METHODS, METHODS, PRIORITY_FREE
 from benchmarks.harness.runner import Budget, Runner, Task
 from lerobot_fdp.envs.cues import CUES
 
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",
-                 "validation_episodes", "n_obs_steps")
-BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None, "n_obs_steps": None}  # rows published before the fields existed
+                 "validation_episodes", "n_obs_steps", "eval_n_action_steps")
+BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None, "n_obs_steps": None, "eval_n_action_steps": None}  # rows published before the fields existed
 # ``cue``: the cue recorded into the training demos; ``cue_condition``: the cue lerobot-eval showed (E5).
 KEY_FIELDS = ("task", "placement", "cue", "demos", "seed", "method", "priority", "shift", "cue_condition")
 KEY_DEFAULTS = {"placement": "default", "cue": "none", "cue_condition": "none"}  # rows published before the fields existed
@@ -74,7 +74,7 @@ def main() -> None:
     parser.add_argument("--placement", default="default", help="object/goal range: narrow | default | wide | a factor")
     parser.add_argument("--demos", type=int, nargs="+", default=[10, 25])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=METHODS)
     parser.add_argument("--priorities", nargs="+", default=["prop>env-state", "env-state>prop"])
     parser.add_argument("--shifts", nargs="+", default=["none"])
     parser.add_argument("--cue", default="none", choices=CUES,
@@ -95,6 +95,8 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=0)
     parser.add_argument("--n-obs-steps", type=int, default=None,
                         help="observation steps of every trained policy (default: each policy's own, 2)")
+    parser.add_argument("--eval-n-action-steps", type=int, default=None,
+                        help="actions executed per chunk in every evaluation (default: each checkpoint's own, 8)")
     parser.add_argument("--lr", type=float, default=Budget.lr)
     parser.add_argument("--warmup", type=int, default=Budget.warmup_steps)
     parser.add_argument("--device", default=Budget.device, help="torch device of every run: cpu, cuda, ...")
@@ -125,6 +127,7 @@ def main() -> None:
         lr=args.lr,
         warmup_steps=args.warmup,
         n_obs_steps=args.n_obs_steps,
+        eval_n_action_steps=args.eval_n_action_steps,
         num_workers=num_workers,
         device=args.device,
         checkpoints=args.checkpoints,

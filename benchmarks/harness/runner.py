@@ -31,6 +31,7 @@ from benchmarks.harness.locks import file_lock
 
 from lerobot_fdp.envs.cues import check_cue
 from lerobot_fdp.policy.priority import ALIASES
+from lerobot_fdp.policy.validation import best_checkpoint
 from lerobot_fdp.search.runs import resume_command, stop_group
 from lerobot_fdp.search.success import check_reports_success
 
@@ -72,6 +73,9 @@ class Budget:
     # Observation steps every trained policy sees (None: each policy's default, 2 for FDP, DP-DiT and
     # LeRobot's diffusion). FDP's residual takes its base's (``n_obs_steps`` is base-defined).
     n_obs_steps: int | None = None
+    # Actions executed per chunk in every evaluation, validation included (None: the checkpoint's own, 8).
+    # Inference only: the trainings keep their own, which also sets the frames a training samples.
+    eval_n_action_steps: int | None = None
     eval_episodes: int = 50
     eval_batch: int = 25
     lr: float = 1e-4  # the paper's AdamW learning rate; the same for every method
@@ -334,6 +338,8 @@ class Runner:
         config = checkpoint / "config.json"
         if config.exists() and json.loads(config.read_text()).get("type") == "fdp":
             command.append(f"--policy.on_deprioritized_failure={self.budget.on_deprioritized_failure}")
+        if self.budget.eval_n_action_steps is not None:
+            command.append(f"--policy.n_action_steps={self.budget.eval_n_action_steps}")
         command.extend(policy_flags)
         started = time.time()
         self._run(command, out.parent / f"{out.name}.eval.log", out)
@@ -379,24 +385,26 @@ class Runner:
     # --- methods ----------------------------------------------------------------------------
 
     def train_method(self, task: Task, data: Path, run_dir: Path, method: str, priority: str) -> Path:
-        """Train ``method`` (FDP and PoCo reuse the base run of their priority) and return its checkpoint."""
+        """Train ``method`` (FDP and PoCo reuse the base run of their priority) and return its checkpoint;
+        ``fdp_base``'s is the base checkpoint FDP's residual is trained over (the lowest validation loss)."""
+        if method == "fdp_base":
+            return best_checkpoint(self._base_run(task, data, run_dir, priority))
         run, flags = self._method_run(task, data, run_dir, method, priority)
-        self.train(task, data, run, flags)
+        self.train(task, data, run, flags, steps=2 * self.budget.steps if method == "dp_dit_equal" else None)
         with self._hold(run / "validation"):
             return self.select_checkpoint(task, run)
 
     def _method_run(self, task: Task, data: Path, run_dir: Path, method: str, priority: str) -> tuple[Path, list[str]]:
         """The run folder and ``lerobot-train`` flags of ``method`` (training the FDP/PoCo base first)."""
         budget = self.budget.fdp_flags()
-        if method == "dp_dit":
-            return run_dir / "dp_dit", ["--policy.type=fdp", f"--policy.priority={joint_order(priority)}", *budget]
+        if method in ("dp_dit", "dp_dit_equal"):  # dp_dit_equal: trained for 2 x the steps (train_method)
+            return run_dir / method, ["--policy.type=fdp", f"--policy.priority={joint_order(priority)}", *budget]
         if method == "diffusion":
             return run_dir / "diffusion", self.diffusion_flags()
         tag = priority.replace(">", "_gt_").replace(",", "+")
         if method == "cfg":
             return run_dir / f"cfg-{tag}", ["--policy.type=fdp", f"--policy.priority={priority}", "--policy.phase=cfg", *budget]
-        base_run = run_dir / f"base-{tag}"
-        self.train(task, data, base_run, ["--policy.type=fdp", f"--policy.priority={priority}", *budget], validated=True)
+        base_run = self._base_run(task, data, run_dir, priority)
         composition = {"poco": "poco", "fdp_output": "output", "fdp_blockwise": "blockwise"}[method]
         flags = [
             "--policy.type=fdp",
@@ -408,6 +416,13 @@ class Runner:
             *self.budget.optimizer_flags(),
         ]
         return run_dir / f"{method}-{tag}", flags
+
+    def _base_run(self, task: Task, data: Path, run_dir: Path, priority: str) -> Path:
+        """The FDP/PoCo base of ``priority`` (its first group), trained once with validated checkpoints."""
+        base_run = run_dir / f"base-{priority.replace('>', '_gt_').replace(',', '+')}"
+        flags = ["--policy.type=fdp", f"--policy.priority={priority}", *self.budget.fdp_flags()]
+        self.train(task, data, base_run, flags, validated=True)
+        return base_run
 
     def adapt(self, task: Task, checkpoint: Path, data: Path, run: Path, method: str) -> Path:
         """Few-shot adaptation on shifted demos: FDP fine-tunes only its residual (the base stays
