@@ -132,7 +132,7 @@ def test_an_interrupted_training_continues_from_its_last_checkpoint_and_ends_as_
     task, flags = Task("metaworld", "tiny"), ["--policy.type=fdp", "--policy.priority=prop>vision,env-state",
                                                *TINY_FLAGS]
     whole = tmp_path / "whole"
-    runner.train(task, data, whole, flags)
+    runner.train(task, data, whole, flags, selected=True)
     assert not (tmp_path / "whole.attempts.json").exists()  # a finished run keeps no attempt ledger
     cut = tmp_path / "cut"
     shutil.copytree(whole, cut, symlinks=True)
@@ -143,7 +143,7 @@ def test_an_interrupted_training_continues_from_its_last_checkpoint_and_ends_as_
     kept = cut / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors"
     (tmp_path / "cut.attempts.json").write_text(json.dumps([kept.stat().st_mtime - 30.0]))  # killed 30 s in
     kept_mtime = kept.stat().st_mtime_ns
-    checkpoint = runner.train(task, data, cut, flags)
+    checkpoint = runner.train(task, data, cut, flags, selected=True)
     assert checkpoint.resolve() == (cut / "checkpoints" / "000008" / "pretrained_model").resolve()
     assert "Resuming data order at epoch 0, sample 64" in (tmp_path / "cut.train.log").read_text()
     record = json.loads((cut / "wall_time.json").read_text())
@@ -236,7 +236,7 @@ def test_e5s_methods_the_base_alone_dp_dit_at_fdps_total_updates_and_actions_per
     trains = [c for c in commands if Path(c[0]).name == "lerobot-train"]
     assert [Path(next(f for f in c if f.startswith("--output_dir=")).split("=", 1)[1]).name for c in trains] == [
         "base-prop_gt_vision", "fdp_blockwise-prop_gt_vision", "dp_dit_equal"]  # the base once
-    assert "--steps=16" in trains[2] and "--policy.priority=prop,vision" in trains[2]
+    assert {"--steps=16", "--save_freq=8", "--policy.priority=prop,vision"} <= set(trains[2])  # selected as DP-DiT is
     assert equal.parts[-4] == "dp_dit_equal"
     evals = [c for c in commands if Path(c[0]).name == "lerobot-eval"]
     assert {"--seed=5000", "--seed=1000"} <= {flag for c in evals for flag in c}  # validation and test evaluations

@@ -82,10 +82,9 @@ def analyse(rows: list[dict]) -> dict:
     return result
 
 
-def label(key: str) -> str:
-    cue, method, *rest = key.replace(": ", "/").split("/")
-    name = LABELS.get(method, method) + (" (control: random cue in its demos)" if cue == "random" else "")
-    return " / ".join([name, *rest])
+def label(cue: str, method: str) -> str:
+    """A policy as the tables name it; the control is the one trained on random-cue demos."""
+    return LABELS.get(method, method) + (" (control: random cue in its demos)" if cue == "random" else "")
 
 
 def markdown(result: dict) -> str:
@@ -93,13 +92,16 @@ def markdown(result: dict) -> str:
     for key, cell in result["success"].items():
         cue, method, condition = key.split("/")
         per_seed = " / ".join(f"{v:.0f}" for v in cell["per_seed"].values())
-        name = LABELS.get(method, method) + (" (control)" if cue == "random" else "")
-        lines.append(f"| {name} | {condition} | {cell['mean']:.1f} | {per_seed} | {cell['episodes']} |")
+        lines.append(f"| {label(cue, method)} | {condition} | {cell['mean']:.1f} | {per_seed} | {cell['episodes']} |")
     lines += ["", "| statistic | mean (points) | 95% interval | per seed | discordant episodes | verdict |",
               "|---|---:|---|---|---|---|"]
     for group in ("primary", "drops", "drop_differences"):
         for key, stats in result[group].items():
-            name = key if group != "drops" else label(key)
+            if group == "drops":  # "<cue>/<method>: <condition> - as_trained"
+                policy, change = key.split(": ")
+                name = f"{label(*policy.split('/'))}: {change}"
+            else:
+                name = key
             lines.append(f"| {name} | {format_points(stats['mean'])} | {format_interval(stats['ci'])} | "
                          f"{format_per_seed(stats['per_seed'])} | {' / '.join(map(str, stats['discordant']))} | "
                          f"{stats.get('verdict', '')} |")

@@ -40,7 +40,8 @@ from lerobot_fdp.envs.cues import CUES
 # What one results root is trained with: rows of another budget may not be mixed into it.
 BUDGET_FIELDS = ("steps", "batch_size", "dim_model", "n_layers", "n_heads", "lr", "warmup_steps", "checkpoints",
                  "validation_episodes", "n_obs_steps", "eval_n_action_steps")
-BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None, "n_obs_steps": None, "eval_n_action_steps": None}  # rows published before the fields existed
+# Rows published before a field existed hold its default:
+BUDGET_DEFAULTS = {"checkpoints": 0, "validation_episodes": None, "n_obs_steps": None, "eval_n_action_steps": None}
 # ``cue``: the cue recorded into the training demos; ``cue_condition``: the cue lerobot-eval showed (E5).
 KEY_FIELDS = ("task", "placement", "cue", "demos", "seed", "method", "priority", "shift", "cue_condition")
 KEY_DEFAULTS = {"placement": "default", "cue": "none", "cue_condition": "none"}  # rows published before the fields existed

@@ -60,6 +60,15 @@ def joint_order(priority: str) -> str:
     return ",".join(sorted(entries, key=lambda entry: rank.get(entry, len(rank))))
 
 
+def priority_tag(priority: str) -> str:
+    """``priority`` as run folders name it.
+
+    >>> priority_tag("prop>vision,env-state")
+    'prop_gt_vision+env-state'
+    """
+    return priority.replace(">", "_gt_").replace(",", "+")
+
+
 @dataclass
 class Budget:
     """The same for every trained network: steps, batch and model size."""
@@ -168,8 +177,6 @@ class Task:
         return flags
 
 
-
-
 @dataclass
 class Runner:
     root: Path
@@ -223,14 +230,17 @@ class Runner:
         return out
 
     def train(
-        self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False, steps: int | None = None
+        self, task: Task, data: Path, run: Path, flags: list[str], validated: bool = False, steps: int | None = None,
+        selected: bool = False,
     ) -> Path:
         """Train into ``run`` once; a unit asking for a run another unit (or another runner on this
-        root) is training waits for it and reuses it."""
+        root) is training waits for it and reuses it. ``validated``: an FDP base, its checkpoints scored by
+        held-out loss; ``selected``: a tested policy, saving the budget's ``checkpoints`` for selection."""
         with self._hold(run):
-            return self._train(task, data, run, flags, validated, steps)
+            return self._train(task, data, run, flags, validated, steps, selected)
 
-    def _train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool, steps: int | None) -> Path:
+    def _train(self, task: Task, data: Path, run: Path, flags: list[str], validated: bool, steps: int | None,
+               selected: bool = False) -> Path:
         checkpoint = run / "checkpoints" / "last" / "pretrained_model"
         if (run / "wall_time.json").exists():  # written once lerobot-train has finished
             return checkpoint
@@ -241,7 +251,7 @@ class Runner:
         every = self.budget.validation_every or max(steps // 4, 1)
         if validated:
             save_every = every
-        elif self.budget.checkpoints and steps == self.budget.steps:  # a policy whose checkpoint is selected
+        elif self.budget.checkpoints and selected:
             save_every = max(steps // self.budget.checkpoints, 1)
         else:
             save_every = steps
@@ -390,7 +400,8 @@ class Runner:
         if method == "fdp_base":
             return best_checkpoint(self._base_run(task, data, run_dir, priority))
         run, flags = self._method_run(task, data, run_dir, method, priority)
-        self.train(task, data, run, flags, steps=2 * self.budget.steps if method == "dp_dit_equal" else None)
+        steps = 2 * self.budget.steps if method == "dp_dit_equal" else None
+        self.train(task, data, run, flags, steps=steps, selected=True)
         with self._hold(run / "validation"):
             return self.select_checkpoint(task, run)
 
@@ -401,7 +412,7 @@ class Runner:
             return run_dir / method, ["--policy.type=fdp", f"--policy.priority={joint_order(priority)}", *budget]
         if method == "diffusion":
             return run_dir / "diffusion", self.diffusion_flags()
-        tag = priority.replace(">", "_gt_").replace(",", "+")
+        tag = priority_tag(priority)
         if method == "cfg":
             return run_dir / f"cfg-{tag}", ["--policy.type=fdp", f"--policy.priority={priority}", "--policy.phase=cfg", *budget]
         base_run = self._base_run(task, data, run_dir, priority)
@@ -419,7 +430,7 @@ class Runner:
 
     def _base_run(self, task: Task, data: Path, run_dir: Path, priority: str) -> Path:
         """The FDP/PoCo base of ``priority`` (its first group), trained once with validated checkpoints."""
-        base_run = run_dir / f"base-{priority.replace('>', '_gt_').replace(',', '+')}"
+        base_run = run_dir / f"base-{priority_tag(priority)}"
         flags = ["--policy.type=fdp", f"--policy.priority={priority}", *self.budget.fdp_flags()]
         self.train(task, data, base_run, flags, validated=True)
         return base_run
