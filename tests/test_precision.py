@@ -8,6 +8,7 @@ import pytest
 import torch
 from conftest import ACTION_DIM, random_batch, tiny_config
 from diffusers.training_utils import EMAModel
+from torch import nn
 
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
@@ -110,6 +111,56 @@ def test_a_bf16_chunk_is_within_tolerance_of_the_fp32_chunk(base_dir, kwargs):
     difference = (got - expected).abs()
     assert difference.mean() < BF16_CHUNK_MEAN_ATOL and difference.max() < BF16_CHUNK_MAX_ATOL, difference
     assert not torch.equal(got, expected)  # bf16 really ran
+
+
+def casts(policy: FDPPolicy, noise: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """A chunk and the number of dtype casts (``aten::_to_copy``) sampling it ran."""
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], acc_events=True) as profile:
+        chunk = policy.predict_action_chunk(observations(), noise=noise)
+    return chunk, sum(event.count for event in profile.key_averages() if event.key == "aten::_to_copy")
+
+
+@pytest.mark.parametrize("kwargs", [PHASES[1], PHASES[2], PHASES[4], PHASES[5], PHASES[-1]],
+                         ids=["cfg", "fdp-blockwise", "fdp-output", "poco", "dp-dit-camera"])
+def test_an_inference_load_stores_bf16_weights_once_and_samples_autocasts_chunk_bit_for_bit(base_dir, tmp_path, kwargs):
+    """``--policy.dtype=bfloat16`` at lerobot-eval: the Linear and convolution weights are stored in bf16
+    once (``ReducedPrecisionWeights``), not cast at every call; the chunk is autocast's over the float32
+    weights, bit for bit, and the float32 parameters are untouched."""
+    from lerobot_fdp.policy.inference_weights import REDUCED_PRECISION_LAYERS, ReducedPrecisionWeights
+
+    trained = make(base_dir, "bfloat16", **kwargs)
+    with torch.no_grad():  # a trained residual, so that the composition matters
+        for p in trained.parameters():
+            torch.manual_seed(p.numel())
+            p.add_(0.05 * torch.randn_like(p))
+    trained.save_pretrained(tmp_path)
+    loaded = FDPPolicy.from_pretrained(tmp_path)
+    copies = loaded.model.inference_weights
+    assert isinstance(copies, ReducedPrecisionWeights) and FDPPolicy(loaded.config).model.inference_weights is None
+    layers = {name for name, m in loaded.model.named_modules() if type(m) in REDUCED_PRECISION_LAYERS}
+    assert set(copies.modules) == layers and len(layers) > 10
+    assert {p.dtype for m in copies.modules.values() for p in m.parameters()} == {torch.bfloat16}
+    built = copies.modules
+    noise = torch.randn(4, 16, ACTION_DIM, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        stored, stored_casts = casts(loaded, noise)
+        loaded.model.inference_weights = None
+        cast, cast_casts = casts(loaded, noise)
+    assert torch.equal(stored, cast) and stored.dtype == torch.float32
+    tensors = sum(1 for m in built.values() for _ in m.parameters())  # each run at least once per chunk
+    assert cast_casts - stored_casts >= tensors, (cast_casts, stored_casts, tensors)  # the weights' casts are gone
+    assert {p.dtype for p in loaded.parameters()} == {torch.float32}
+    assert all(type(m) in REDUCED_PRECISION_LAYERS for m in loaded.model.modules() if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d)))
+    assert all(torch.equal(v, trained.state_dict()[k]) for k, v in loaded.state_dict().items())
+    loaded.model.inference_weights = copies
+    with torch.no_grad():
+        assert torch.equal(loaded.predict_action_chunk(observations(), noise=noise), stored)
+        assert all(copies.modules[name] is built[name] for name in built)  # the weights did not change: kept
+        for p in loaded.parameters():  # an in-place change (an optimizer step): the next chunk rebuilds them
+            p.mul_(1.5)
+        moved = loaded.predict_action_chunk(observations(), noise=noise)
+        loaded.model.inference_weights = None
+        assert not torch.equal(moved, stored) and torch.equal(moved, loaded.predict_action_chunk(observations(), noise=noise))
 
 
 @pytest.mark.parametrize("kwargs", [PHASES[0], PHASES[1], PHASES[4]], ids=["dp-dit", "cfg", "fdp-output"])

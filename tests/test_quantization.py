@@ -74,11 +74,11 @@ def float32_twin(path) -> FDPPolicy:
 def test_an_inference_load_samples_with_int8_linears_close_to_float32(checkpoints, method):
     policy = FDPPolicy.from_pretrained(checkpoints[method])
     reference = float32_twin(checkpoints[method])
-    assert policy.model.int8 is not None and reference.model.int8 is None
-    int8_types = {type(m).__name__ for m in policy.model.int8.modules.values()}
-    assert int8_types == {"Linear"} and all(type(m) is not nn.Linear for m in policy.model.int8.modules.values())
-    assert set(policy.model.int8.modules) == set(quantization.denoising_linears(policy.model, "base"))
-    assert not any("encoder" in name or "tokenizer" in name for name in policy.model.int8.modules)
+    assert policy.model.inference_weights is not None and reference.model.inference_weights is None
+    int8_types = {type(m).__name__ for m in policy.model.inference_weights.modules.values()}
+    assert int8_types == {"Linear"} and all(type(m) is not nn.Linear for m in policy.model.inference_weights.modules.values())
+    assert set(policy.model.inference_weights.modules) == set(quantization.denoising_linears(policy.model, "base"))
+    assert not any("encoder" in name or "tokenizer" in name for name in policy.model.inference_weights.modules)
     got, expected = chunk(policy), chunk(reference)
     difference = (got - expected).abs().max()
     print(f"{method}: max |int8 - float32| = {float(difference):.4f}")
@@ -110,11 +110,11 @@ def test_int8_keeps_the_residuals_in_float32_unless_its_scope_is_all(checkpoints
     linears = quantization.denoising_linears(policy.model, "all")
     residual = {name for name in linears if name.split(".")[0] in ("residual", "frozen_residuals")}
     assert residual and (method != "chained" or any(n.startswith("frozen_residuals.") for n in residual))
-    assert set(policy.model.int8.modules) == linears.keys() - residual
+    assert set(policy.model.inference_weights.modules) == linears.keys() - residual
     assert fired_linears(policy) == residual  # the residual ran in float32, no base Linear did
     config = PreTrainedConfig.from_pretrained(checkpoints[method], cli_overrides=["--int8_scope=all"])
     everything = FDPPolicy.from_pretrained(checkpoints[method], config=config)
-    assert set(everything.model.int8.modules) == linears.keys() and fired_linears(everything) == set()
+    assert set(everything.model.inference_weights.modules) == linears.keys() and fired_linears(everything) == set()
     assert not torch.equal(chunk(everything), chunk(policy))
 
 
@@ -137,9 +137,9 @@ def test_training_never_uses_int8(checkpoints):
     reference = float32_twin(path)
     stats = {"observation.state": {"mean": torch.zeros(5), "std": torch.ones(5)}}
     fine_tuned = FDPPolicy.from_pretrained(path, dataset_stats=stats, training_state=False)
-    assert fine_tuned.model.int8 is None
+    assert fine_tuned.model.inference_weights is None
     assert torch.equal(chunk(fine_tuned), chunk(reference))
-    assert FDPPolicy(tiny_config(inference_quantization="int8")).model.int8 is None
+    assert FDPPolicy(tiny_config(inference_quantization="int8")).model.inference_weights is None
     loaded = FDPPolicy.from_pretrained(path)
     loaded.train()
     with torch.no_grad():  # train mode samples with the float32 weights too
@@ -156,7 +156,7 @@ def test_the_int8_copies_follow_the_float32_weights(checkpoints):
     before = chunk(loaded)
     perturbed(other, seed=9)
     loaded.load_state_dict(other.state_dict())
-    other.model.int8 = quantization.Int8Inference(other.model)
+    other.model.inference_weights = quantization.Int8Inference(other.model)
     after = chunk(loaded)
     assert not torch.equal(after, before) and torch.equal(after, chunk(other))
 

@@ -279,13 +279,13 @@ def test_int8_copies_are_never_rebuilt_off_the_cpu(checkpoints):
     --policy_device; the int8 copies, rebuilt from the moved weights at the next chunk, refuse instead.
     (No GPU here: the meta device stands for it; the GPU check runs the same on CUDA.)"""
     policy = FDPPolicy.from_pretrained(checkpoints["int8"])
-    assert policy.model.int8 is not None
-    with policy.model.int8.swapped(policy.model):  # on the CPU: built and swapped in
+    assert policy.model.inference_weights is not None
+    with policy.model.inference_weights.swapped(policy.model):  # on the CPU: built and swapped in
         pass
     policy.to("meta")
     with (pytest.raises(RuntimeError, match=r"--policy.inference_quantization=int8 runs on a CPU only, but the "
                                             r"policy's weights are on meta .*--policy_device=meta"),
-          policy.model.int8.swapped(policy.model)):
+          policy.model.inference_weights.swapped(policy.model)):
         pass
     from torch import nn
 

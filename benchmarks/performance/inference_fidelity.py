@@ -134,7 +134,7 @@ def measure(checkpoint: Path, dataset_root: Path, count: int, residual_parts: bo
     if residual_parts and policy.config.phase == "residual" and policy.config.composition == "blockwise":
         for part, prefixes in RESIDUAL_PARTS.items():
             parts[part] = load(checkpoint)
-            parts[part].model.int8 = Int8Inference(parts[part].model, scope="all", keep_float=prefixes(policy.config.n_layers))
+            parts[part].model.inference_weights = Int8Inference(parts[part].model, scope="all", keep_float=prefixes(policy.config.n_layers))
             results[f"int8_all, {part} float32"] = []
     shares, outside = [], []
     for i, observation in enumerate(observations):

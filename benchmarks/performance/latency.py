@@ -5,7 +5,9 @@ For DP-DiT (FDP's base on every modality), FDP block-wise (conv zero layers) and
 DPM-Solver++ 2, UniPC 4; ``dpm3``: DPM-Solver++ 3) and precision (float32; ``bf16``: bfloat16 autocast; int8: ``--policy.inference_quantization=int8``'s
 ``Int8Inference`` for FDP, its default ``--policy.int8_scope=base`` keeping the residual float32, and
 ``int8-all`` with the residual in int8 too (FDP only); torch.ao's dynamic int8 of the UNet's Linear
-layers for LeRobot's policy),
+layers for LeRobot's policy; ``bf16`` for FDP as ``--policy.dtype=bfloat16`` loads it, the Linear and
+convolution weights stored in bf16 once, and ``bf16-cast``, FDP only, autocast over the float32 weights,
+cast at every call: the difference is ``inference_weights.ReducedPrecisionWeights``'s gain),
 in the two settings of ``benchmarks/performance/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
 and two 96x96 cameras). Every (model, sampler, precision) cell is timed once per round, rounds
 interleaved, so machine noise hits all cells alike; p50 and p90 over ``--repeats`` rounds.
@@ -42,6 +44,7 @@ from torch import nn
 
 from benchmarks.performance.speed import ACTION, SETTINGS, machine, policy_features, random_batch
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
+from lerobot_fdp.policy.inference_weights import ReducedPrecisionWeights
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 from lerobot_fdp.policy.quantization import Int8Inference
 from lerobot_fdp.policy.samplers import make_sampler
@@ -54,8 +57,9 @@ LABELS = {"ddim8": "DDIM 8", "dpm4": "DPM-Solver++ 4", "dpm3": "DPM-Solver++ 3",
           "unipc4": "UniPC 4"}
 # int8: --policy.inference_quantization=int8 as loaded (its default --policy.int8_scope=base: the residual
 # float32); int8-all: every denoising network in int8 (FDP only; for the others it is int8); bf16: the
-# networks under bfloat16 autocast (--policy.dtype=bfloat16; native only on AVX-512-BF16 or AMX CPUs).
-PRECISIONS = ("fp32", "int8", "int8-all", "bf16")
+# networks under bfloat16 autocast (--policy.dtype=bfloat16; native only on AVX-512-BF16 or AMX CPUs), for FDP
+# with the weights stored in bf16 as an inference load does; bf16-cast: autocast over the float32 weights (FDP only).
+PRECISIONS = ("fp32", "int8", "int8-all", "bf16", "bf16-cast")
 DEFAULT_SAMPLERS = ("ddim8", "dpm4", "dpm2", "unipc4")
 DEFAULT_PRECISIONS = ("fp32", "int8", "int8-all")
 
@@ -80,8 +84,9 @@ class Cell:
         if self.is_fdp:
             scheduler = model.model.noise_scheduler
             # as from_pretrained builds it for --policy.inference_quantization=int8
-            self.int8 = {scope: Int8Inference(model.model, scope=name, swaps=model.lifecycle)
-                         for scope, name in (("int8", "base"), ("int8-all", "all"))}
+            self.copies = {scope: Int8Inference(model.model, scope=name, swaps=model.lifecycle)
+                           for scope, name in (("int8", "base"), ("int8-all", "all"))}
+            self.copies["bf16"] = ReducedPrecisionWeights(model.model, torch.bfloat16, swaps=model.lifecycle)
         else:
             scheduler = model.diffusion.noise_scheduler
             self.float_unet = model.diffusion.unet
@@ -94,11 +99,11 @@ class Cell:
 
     def select(self, sampler: str, precision: str) -> None:
         steps = SAMPLER_SETTINGS[sampler][1]
-        self.bf16 = precision == "bf16"
+        self.bf16 = precision.startswith("bf16")
         if self.is_fdp:
             self.model.model.sampler = self.samplers[sampler]
             self.model.config.num_inference_steps = steps
-            self.model.model.int8 = self.int8.get(precision)
+            self.model.model.inference_weights = self.copies.get(precision)
             self.model.config.dtype = "bfloat16" if self.bf16 else "float32"  # FDPModel.autocast reads it
         else:
             self.model.diffusion.noise_scheduler = self.samplers[sampler]
@@ -106,7 +111,10 @@ class Cell:
             self.model.diffusion.unet = self.int8_unet if precision.startswith("int8") else self.float_unet
 
     def runs(self, precision: str) -> bool:
-        """int8-all differs from int8 only where there is a residual (FDP's composition)."""
+        """int8-all differs from int8 only where there is a residual (FDP's composition); bf16-cast
+        from bf16 only where bf16 stores the weights (FDP)."""
+        if precision == "bf16-cast":
+            return self.is_fdp
         return precision != "int8-all" or (self.is_fdp and self.model.config.phase == "residual")
 
     @torch.no_grad()

@@ -6,14 +6,15 @@ elsewhere torch emulates it, several times slower than float32 (5x on a 2-core A
 has fast int8 kernels (VNNI); a torch without the kernels is refused by ``quantization.check_int8_kernels``.
 
 :func:`warn_of_slow_settings` times a DiT-S-sized MLP (256 -> 1024 -> 256 on 64 rows; best of 9, interleaved,
-a few milliseconds) in float32 and in the setting, as the policy runs it (autocast; the int8 Linear of
-``quantization``): a setting measured slower than float32 by more than :data:`SLOWER` is logged as a
+a few milliseconds) in float32 and in the setting, as the policy runs it (bf16 weights under autocast,
+``inference_weights``; the int8 Linear of ``quantization``): a setting measured slower than float32 by more than :data:`SLOWER` is logged as a
 warning naming the flag, the measured ratio and the alternative. Nothing is measured for float32 or off
 the CPU; the result is kept per setting for the process.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 import time
@@ -57,11 +58,12 @@ def measured_slowdown(setting: str) -> float:
     ``setting``: ``bfloat16`` (autocast, as the policy runs) or ``int8`` (torch.ao dynamic quantisation)."""
     probe, x = _probe(), torch.randn(64, 256, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
-        if setting == "bfloat16":
+        if setting == "bfloat16":  # the weights stored in bf16 (inference_weights), autocast
+            bf16 = copy.deepcopy(probe).to(torch.bfloat16)
 
             def run():
                 with torch.autocast("cpu", dtype=torch.bfloat16):
-                    return probe(x)
+                    return bf16(x)
 
         elif setting == "int8":
             quantized = nn.Sequential(int8_linear(probe[0]), probe[1], int8_linear(probe[2]))

@@ -21,7 +21,7 @@ from lerobot_fdp.nn.conditional_dit import ConditionalDiT
 from lerobot_fdp.policy.chunk_inpainting import ChunkPrefix
 from lerobot_fdp.policy.compositions import Context, make_composition
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
-from lerobot_fdp.policy.quantization import Int8Inference
+from lerobot_fdp.policy.inference_weights import InferenceWeights
 from lerobot_fdp.policy.samplers import make_sampler
 
 
@@ -57,7 +57,9 @@ class FDPModel(nn.Module):
         )
         # The chunk's sampler (--policy.sampler; ddim: DDIMScheduler.from_config(...).set_timesteps(steps)).
         self.sampler = make_sampler(config.sampler, self.noise_scheduler, config.num_inference_steps)
-        self.int8: Int8Inference | None = None  # int8 copies of the denoising Linears, for inference
+        # The layers an inference load samples with in place of the float32 ones: int8 copies
+        # (quantization.Int8Inference) or reduced-precision ones (inference_weights), else None.
+        self.inference_weights: InferenceWeights | None = None
         self._compiled_noise = None
 
     # --- the networks -----------------------------------------------------------------------
@@ -112,10 +114,10 @@ class FDPModel(nn.Module):
         """A whole chunk (B, H, A) by the sampler over the composed prediction, from ``noise`` (B, H, A)
         or fresh noise. With a ``prefix``, each step's prediction is pulled towards it
         (``ChunkPrefix.guide``). The encodings and the modulations fixed within the chunk are computed
-        once. The chunk stays float32; the networks run in ``dtype``, or with int8 Linears in eval mode
-        where ``int8`` is set."""
-        int8 = self.int8.swapped(self) if self.int8 is not None and not self.training else nullcontext()
-        with int8:
+        once. The chunk stays float32; the networks run in ``dtype``, in eval mode with the layers of
+        ``inference_weights`` where it is set (int8, or weights stored in ``dtype``)."""
+        copies = self.inference_weights
+        with copies.swapped(self) if copies is not None and not self.training else nullcontext():
             with self.autocast():
                 context = self.encode(observations)
                 step_modulations = self.step_modulations(context)

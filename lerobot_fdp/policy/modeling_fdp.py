@@ -31,6 +31,7 @@ from lerobot_fdp.policy.cpu_speed import warn_of_slow_settings
 from lerobot_fdp.policy.draws import crop_generator, frame_keys, training_draws, validation_draws
 from lerobot_fdp.policy.episode_noise import EpisodeNoise
 from lerobot_fdp.policy.fdp_model import FDPModel
+from lerobot_fdp.policy.inference_weights import ReducedPrecisionWeights
 from lerobot_fdp.policy.input_health import ConstantFrames, InputMonitor
 from lerobot_fdp.policy.lerobot_api import check_train_flags, save_lerobot_weights, whole_state, writes_files
 from lerobot_fdp.policy.model_card import build_model_card
@@ -444,8 +445,10 @@ class FDPPolicy(PreTrainedPolicy):
         ``from_pretrained`` calls pass no statistics and load the EMA weights alone.
 
         Such an inference load with ``inference_quantization=int8`` also builds the int8 copies that
-        sampling uses (``quantization.Int8Inference``); it raises here where int8 cannot run. A
-        training run (dataset statistics given) samples in float32.
+        sampling uses (``quantization.Int8Inference``), and raises here where int8 cannot run; with a
+        reduced-precision ``dtype`` it stores the networks' Linear and convolution weights in it once
+        (``inference_weights.ReducedPrecisionWeights``: the same chunk as autocast's per-call casts). A
+        training run (dataset statistics given) samples with its float32 weights.
         """
         policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         if training_state is None:
@@ -462,8 +465,11 @@ class FDPPolicy(PreTrainedPolicy):
                 )
         inference = not training_state and kwargs.get("dataset_stats") is None
         if policy.config.inference_quantization == "int8" and inference:
-            policy.model.int8 = Int8Inference(policy.model, swaps=policy.lifecycle)
+            policy.model.inference_weights = Int8Inference(policy.model, swaps=policy.lifecycle)
             warn_of_slow_settings(policy.config.device, "float32", "int8")
+        elif policy.config.dtype != "float32" and inference:
+            policy.model.inference_weights = ReducedPrecisionWeights(policy.model, policy.config.torch_dtype,
+                                                                     swaps=policy.lifecycle)
         return policy
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):

@@ -26,10 +26,11 @@ from __future__ import annotations
 import copy
 import logging
 import warnings
-from contextlib import contextmanager
 
 import torch
 from torch import nn
+
+from lerobot_fdp.policy.inference_weights import InferenceWeights
 
 logger = logging.getLogger(__name__)
 
@@ -107,46 +108,44 @@ def denoising_linears(model: nn.Module, scope: str = "all") -> dict[str, nn.Line
     }
 
 
-class Int8Inference:
-    """Int8 copies of a policy's denoising Linears, swapped in while it samples. Built for a policy
-    loaded for inference (``FDPPolicy.from_pretrained``); raises before any episode where this CPU
-    cannot run int8."""
+class Int8Inference(InferenceWeights):
+    """Int8 copies of a policy's denoising Linears, swapped in while it samples
+    (``inference_weights.InferenceWeights``). Built for a policy loaded for inference
+    (``FDPPolicy.from_pretrained``); raises before any episode where this CPU cannot run int8."""
 
     def __init__(self, policy: nn.Module, scope: str | None = None, keep_float: tuple[str, ...] = (),
                  swaps=None):
         """``policy``: the module holding the denoising networks (``FDPModel``: ``base``, ``residual``,
         ...), with its ``config``. ``scope``: ``--policy.int8_scope`` (None: the config's).
         ``keep_float``: prefixes of qualified Linear names also kept float32 (a measurement's knob:
-        ``benchmarks.performance.inference_fidelity``). ``swaps``: what swaps weights in through ``.data``, which the
-        tensors' versions do not show, with its ``ema_active`` (the policy's ``TrainingLifecycle``)."""
-        self._swaps = swaps
+        ``benchmarks.performance.inference_fidelity``). ``swaps``: the policy's ``TrainingLifecycle``
+        (``InferenceWeights``)."""
+        super().__init__(swaps)
         device = next(policy.parameters()).device
         check_int8_settings(str(device), policy.config.dtype, policy.config.compile_model)
         check_int8_kernels()
         self.scope = policy.config.int8_scope if scope is None else scope
         self.keep_float = tuple(keep_float)
-        self._fingerprint = None
-        self._int8: dict[str, nn.Module] = {}
-        self._refresh(policy)
+        self.refresh(policy)
         logger.info(
             "FDP: int8 inference (--policy.inference_quantization=int8, --policy.int8_scope=%s): %d Linear "
             "layers of the denoising networks run with int8 weights (torch.ao dynamic quantisation, per "
             "output channel).",
             self.scope,
-            len(self._int8),
+            len(self._copies),
         )
 
-    def _state(self, linears: dict[str, nn.Linear]) -> tuple:
-        """What identifies the float32 weights: each tensor's storage and in-place version, and which of
-        the EMA or the trained weights are in (diffusers' EMA swaps them through ``.data``)."""
-        tensors = [t for linear in linears.values() for t in (linear.weight, linear.bias) if t is not None]
-        return getattr(self._swaps, "ema_active", None), tuple((t.data_ptr(), t._version) for t in tensors)
+    def layers(self, model: nn.Module) -> dict[str, nn.Module]:
+        return {name: linear for name, linear in denoising_linears(model, self.scope).items()
+                if not name.startswith(self.keep_float)}
 
-    @staticmethod
-    def _check_on_cpu(linears: dict[str, nn.Linear]) -> None:
+    def copy(self, layer: nn.Module) -> nn.Module:
+        return int8_linear(layer)
+
+    def check(self, layers: dict[str, nn.Module]) -> None:
         """int8 copies are built from CPU weights only: a policy moved elsewhere after loading (LeRobot's
         policy server moves it to the client's --policy_device) raises, naming both."""
-        for name, linear in linears.items():
+        for name, linear in layers.items():
             device = linear.weight.device
             if device.type != "cpu":
                 raise RuntimeError(
@@ -155,38 +154,3 @@ class Int8Inference:
                     f"--policy_device={device.type}): keep the policy on the CPU (--policy_device=cpu), or load "
                     "it with --policy.inference_quantization=none."
                 )
-
-    def _refresh(self, policy: nn.Module) -> None:
-        linears = {
-            name: linear
-            for name, linear in denoising_linears(policy, self.scope).items()
-            if not name.startswith(self.keep_float)
-        }
-        self._check_on_cpu(linears)  # every chunk: a move to another device rebuilds nothing unchecked
-        state = self._state(linears)
-        if state != self._fingerprint:
-            with torch.no_grad():
-                self._int8 = {name: int8_linear(linear) for name, linear in linears.items()}
-            self._fingerprint = state
-
-    @property
-    def modules(self) -> dict[str, nn.Module]:
-        """{qualified name: int8 Linear} as last built."""
-        return dict(self._int8)
-
-    @contextmanager
-    def swapped(self, policy: nn.Module):
-        """Within the block, ``policy``'s denoising Linears are their int8 copies (rebuilt first if
-        the float32 weights changed); restored on exit."""
-        self._refresh(policy)
-        originals = []
-        try:
-            for name, int8 in self._int8.items():
-                parent_name, _, child = name.rpartition(".")
-                parent = policy.get_submodule(parent_name)
-                originals.append((parent, child, parent._modules[child]))
-                parent._modules[child] = int8
-            yield
-        finally:
-            for parent, child, original in reversed(originals):
-                parent._modules[child] = original
