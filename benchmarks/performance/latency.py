@@ -8,8 +8,9 @@ DPM-Solver++ 2, UniPC 4; ``dpm3``: DPM-Solver++ 3) and precision (float32; ``bf1
 layers for LeRobot's policy; ``bf16`` for FDP as ``--policy.dtype=bfloat16`` loads it, the Linear and
 convolution weights stored in bf16 once, and ``bf16-cast``, FDP only, autocast over the float32 weights,
 cast at every call: the difference is ``inference_weights.ReducedPrecisionWeights``'s gain),
-in the two settings of ``benchmarks/performance/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
-and two 96x96 cameras). Every (model, sampler, precision) cell is timed once per round, rounds
+in the settings of ``benchmarks/performance/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
+and two 96x96 cameras; ``door-cameras``, not run by default: Adroit Door's shapes and the two cameras,
+issue 62's table). Every (model, sampler, precision) cell is timed once per round, rounds
 interleaved, so machine noise hits all cells alike; p50 and p90 over ``--repeats`` rounds.
 
 ``CPU ms``: this process's CPU time per chunk (all its threads), which a machine shared with other
@@ -23,6 +24,8 @@ Gaussian noise prediction); the second is int8's numerical effect on these netwo
 
     .venv/bin/python -m benchmarks.performance.latency                        # both settings, DiT-S, 7 rounds
     .venv/bin/python -m benchmarks.performance.latency --settings cameras --models "DP-DiT" "FDP blockwise (conv)"
+    .venv/bin/python -m benchmarks.performance.latency --settings door-cameras --samplers ddim8 dpm4 dpm3 \
+        --precisions fp32 bf16 bf16-cast int8 --repeats 5          # issue 62 item 3's table
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_pre_post_processors
 from torch import nn
 
-from benchmarks.performance.speed import ACTION, SETTINGS, machine, policy_features, random_batch
+from benchmarks.performance.speed import ACTION, DEFAULT_SETTINGS, SETTINGS, machine, policy_features, random_batch
 from lerobot_fdp.policy.configuration_fdp import FDPConfig
 from lerobot_fdp.policy.inference_weights import ReducedPrecisionWeights
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
@@ -213,7 +216,7 @@ def measure(setting: str, args, workdir: Path) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     parser.add_argument("--samplers", nargs="+", default=list(DEFAULT_SAMPLERS), choices=list(SAMPLER_SETTINGS))
     parser.add_argument("--precisions", nargs="+", default=list(DEFAULT_PRECISIONS), choices=list(PRECISIONS))

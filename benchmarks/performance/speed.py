@@ -5,7 +5,8 @@ output, FDP block-wise (conv and linear zero layers) and LeRobot's own ``diffusi
 in float32 and bfloat16 (``--policy.dtype``: autocast, float32 weights), in two settings:
 
 - ``lowdim``: Adroit Door's shapes (state 27, environment state 12, action 28), ``prop>env-state``;
-- ``cameras``: the paper's visual setting, state and two 96x96 cameras, ``prop>vision``.
+- ``cameras``: the paper's visual setting, state and two 96x96 cameras, ``prop>vision``;
+- ``door-cameras`` (not run by default): Adroit Door's shapes and the two cameras, ``prop>env-state,vision``.
 
 Columns: chunk latency at batch 1 (``predict_action_chunk``, encodings and all), training samples/s
 at batch 64 with the batch ready in memory (compute only) and drawn from a ``LeRobotDataset`` through
@@ -49,7 +50,11 @@ CAMERAS, IMAGE = ("left", "right"), 96
 SETTINGS = {  # name -> (observation keys, DP-DiT's priority, FDP's priority)
     "lowdim": (("observation.state", "observation.environment_state"), "prop,env-state", "prop>env-state"),
     "cameras": (("observation.state", *(f"observation.images.{c}" for c in CAMERAS)), "prop,vision", "prop>vision"),
+    # issue 62's table: Adroit Door's shapes and the two cameras, FDP's base on the state alone
+    "door-cameras": (("observation.state", "observation.environment_state", *(f"observation.images.{c}" for c in CAMERAS)),
+                     "prop,env-state,vision", "prop>env-state,vision"),
 }
+DEFAULT_SETTINGS = ("lowdim", "cameras")
 PRECISIONS = ("float32", "bfloat16")
 REFERENCE = "DP-DiT"
 
@@ -355,7 +360,7 @@ def machine(device: str) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=list(PRECISIONS) + ["float16"])
     parser.add_argument("--dim", type=int, default=384)
     parser.add_argument("--layers", type=int, default=12)
