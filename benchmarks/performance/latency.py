@@ -7,7 +7,9 @@ DPM-Solver++ 2, UniPC 4; ``dpm3``: DPM-Solver++ 3) and precision (float32; ``bf1
 ``int8-all`` with the residual in int8 too (FDP only); torch.ao's dynamic int8 of the UNet's Linear
 layers for LeRobot's policy; ``bf16`` for FDP as ``--policy.dtype=bfloat16`` loads it, the Linear and
 convolution weights stored in bf16 once, and ``bf16-cast``, FDP only, autocast over the float32 weights,
-cast at every call: the difference is ``inference_weights.ReducedPrecisionWeights``'s gain),
+cast at every call: the difference is ``inference_weights.ReducedPrecisionWeights``'s gain; ``fp32+compile``
+and ``bf16+compile``, FDP only: the same with ``--policy.compile_model=true``, ``torch.compile`` of the
+denoising step, its compile time paid in the warm-up),
 in the settings of ``benchmarks/performance/speed.py`` (``lowdim``: Adroit Door's shapes; ``cameras``: state
 and two 96x96 cameras; ``door-cameras``, not run by default: Adroit Door's shapes and the two cameras,
 issue 62's table). Every (model, sampler, precision) cell is timed once per round, rounds
@@ -62,7 +64,7 @@ LABELS = {"ddim8": "DDIM 8", "dpm4": "DPM-Solver++ 4", "dpm3": "DPM-Solver++ 3",
 # float32); int8-all: every denoising network in int8 (FDP only; for the others it is int8); bf16: the
 # networks under bfloat16 autocast (--policy.dtype=bfloat16; native only on AVX-512-BF16 or AMX CPUs), for FDP
 # with the weights stored in bf16 as an inference load does; bf16-cast: autocast over the float32 weights (FDP only).
-PRECISIONS = ("fp32", "int8", "int8-all", "bf16", "bf16-cast")
+PRECISIONS = ("fp32", "int8", "int8-all", "bf16", "bf16-cast", "fp32+compile", "bf16+compile")
 DEFAULT_SAMPLERS = ("ddim8", "dpm4", "dpm2", "unipc4")
 DEFAULT_PRECISIONS = ("fp32", "int8", "int8-all")
 
@@ -106,7 +108,8 @@ class Cell:
         if self.is_fdp:
             self.model.model.sampler = self.samplers[sampler]
             self.model.config.num_inference_steps = steps
-            self.model.model.inference_weights = self.copies.get(precision)
+            self.model.model.inference_weights = self.copies.get(precision.removesuffix("+compile"))
+            self.model.config.compile_model = precision.endswith("+compile")  # FDPModel._denoiser reads it
             self.model.config.dtype = "bfloat16" if self.bf16 else "float32"  # FDPModel.autocast reads it
         else:
             self.model.diffusion.noise_scheduler = self.samplers[sampler]
@@ -115,8 +118,8 @@ class Cell:
 
     def runs(self, precision: str) -> bool:
         """int8-all differs from int8 only where there is a residual (FDP's composition); bf16-cast
-        from bf16 only where bf16 stores the weights (FDP)."""
-        if precision == "bf16-cast":
+        from bf16 only where bf16 stores the weights (FDP); compiled cells are FDP's."""
+        if precision == "bf16-cast" or precision.endswith("+compile"):
             return self.is_fdp
         return precision != "int8-all" or (self.is_fdp and self.model.config.phase == "residual")
 
