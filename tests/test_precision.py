@@ -8,7 +8,6 @@ import pytest
 import torch
 from conftest import ACTION_DIM, random_batch, tiny_config
 from diffusers.training_utils import EMAModel
-from torch import nn
 
 from lerobot_fdp.policy.modeling_fdp import FDPPolicy
 
@@ -150,7 +149,7 @@ def test_an_inference_load_stores_bf16_weights_once_and_samples_autocasts_chunk_
     tensors = sum(1 for m in built.values() for _ in m.parameters())  # each run at least once per chunk
     assert cast_casts - stored_casts >= tensors, (cast_casts, stored_casts, tensors)  # the weights' casts are gone
     assert {p.dtype for p in loaded.parameters()} == {torch.float32}
-    assert all(type(m) in REDUCED_PRECISION_LAYERS for m in loaded.model.modules() if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d)))
+    assert not any(loaded.model.get_submodule(name) is built[name] for name in built)  # the originals restored
     assert all(torch.equal(v, trained.state_dict()[k]) for k, v in loaded.state_dict().items())
     loaded.model.inference_weights = copies
     with torch.no_grad():
